@@ -1,0 +1,44 @@
+"""One exception tree for the whole project.
+
+Every error raised on purpose by cspr-hil derives from :class:`CsprError`; its message says
+what went wrong and what to do next.
+"""
+from __future__ import annotations
+
+
+class CsprError(Exception):
+    """Base class of every error raised on purpose by cspr-hil."""
+
+
+class ConfigError(CsprError):
+    """A configuration file is missing, unreadable or holds a bad value.
+
+    ``file`` and ``key`` name the place at fault (``key`` is dotted, e.g. ``load.mass_kg``).
+    """
+
+    def __init__(self, file: str, key: str, message: str):
+        self.file = str(file)
+        self.key = key
+        self.message = message
+        where = f"{self.file}: {key}" if key else self.file
+        super().__init__(f"{where}: {message}")
+
+
+class KinematicsError(CsprError):
+    """A pose is singular or unreachable (e.g. the load in the anchor plane)."""
+
+
+class SolverError(CsprError):
+    """The QP solver did not return a solution; the caller decides the fallback."""
+
+
+class TrajectoryError(CsprError):
+    """A reference trajectory is malformed or leaves the allowed workspace."""
+
+
+class DriveError(CsprError):
+    """A servo drive or the CAN bus misbehaved (fault, wrong configuration, lost frames)."""
+
+
+class SafetyStop(CsprError):
+    """Raised inside the executive when the supervisor decides to stop the rig."""

@@ -1,0 +1,251 @@
+"""CiA 402 (IEC 61800-7-201) power state machine and CANopen constants shared by the gateway's
+drivers and the drive emulator.
+
+Both sides implement the standard; this module holds only what the standard fixes: object
+indices, controlword commands, statusword decoding and the transition table (transition numbers
+in comments are the standard's). No bus I/O here.
+"""
+from __future__ import annotations
+
+import enum
+
+# ---------------------------------------------------------------------------------------------
+# Object dictionary indices (CiA 301 / CiA 402)
+# ---------------------------------------------------------------------------------------------
+OD_DEVICE_TYPE = 0x1000
+OD_ERROR_REGISTER = 0x1001
+OD_COMM_CYCLE_PERIOD = 0x1006        # UINT32, us
+OD_CONSUMER_HEARTBEAT = 0x1016       # sub1: UINT32 (node << 16 | ms)
+OD_PRODUCER_HEARTBEAT = 0x1017       # UINT16, ms
+OD_RPDO_COMM = 0x1400                # + n (0..3)
+OD_RPDO_MAP = 0x1600
+OD_TPDO_COMM = 0x1800
+OD_TPDO_MAP = 0x1A00
+OD_ABORT_CONNECTION = 0x6007         # INT16
+OD_ERROR_CODE = 0x603F               # UINT16
+OD_CONTROLWORD = 0x6040              # UINT16
+OD_STATUSWORD = 0x6041               # UINT16
+OD_QUICK_STOP_OPTION = 0x605A        # INT16
+OD_MODES_OF_OPERATION = 0x6060       # INT8
+OD_MODES_OF_OPERATION_DISPLAY = 0x6061
+OD_POSITION_ACTUAL = 0x6064          # INT32, increments
+OD_VELOCITY_ACTUAL = 0x606C          # INT32, velocity unit (60A9h)
+OD_TARGET_TORQUE = 0x6071            # INT16, per mille of 6076h
+OD_MAX_TORQUE = 0x6072               # UINT16, per mille of 6076h
+OD_MOTOR_RATED_TORQUE = 0x6076       # UINT32
+OD_TORQUE_ACTUAL = 0x6077            # INT16, per mille of 6076h
+OD_POLARITY = 0x607E                 # UINT8
+OD_MAX_MOTOR_SPEED = 0x6080          # UINT32, rpm
+OD_TORQUE_SLOPE = 0x6087             # UINT32, per mille / s
+OD_POSITION_ENCODER_RESOLUTION = 0x608F  # sub1 increments, sub2 motor revolutions
+OD_GEAR_RATIO = 0x6091               # sub1 motor revs, sub2 shaft revs
+OD_SI_UNIT_VELOCITY = 0x60A9         # UINT32
+OD_INTERPOLATION_TIME_PERIOD = 0x60C2  # sub1 value UINT8, sub2 index INT8 (power of ten, s)
+OD_SUPPORTED_DRIVE_MODES = 0x6502    # UINT32
+
+MODE_CST = 10
+MODE_CSV = 9
+MODE_CSP = 8
+SUPPORTED_MODE_CST_BIT = 0x200
+
+# 60A9h encodings (CiA 402 SI unit: [prefix, unit, denominator, 0] as bytes, little endian as
+# a UINT32: 0x00 | unit << 16 | prefix << 24 ...). Values used by real drives:
+SI_VELOCITY_RPM = 0x00B44700        # maxon's default: revolutions per minute
+SI_VELOCITY_INC_PER_S = 0x00B50300  # increments per second (unit 0xB5 inc, denominator 03h s)
+
+# ---------------------------------------------------------------------------------------------
+# CANopen services
+# ---------------------------------------------------------------------------------------------
+COB_NMT = 0x000
+COB_SYNC = 0x080
+COB_EMCY = 0x080      # + node id
+COB_TPDO = (0x180, 0x280, 0x380, 0x480)  # + node id
+COB_RPDO = (0x200, 0x300, 0x400, 0x500)  # + node id
+COB_SDO_TX = 0x580    # server -> client, + node id
+COB_SDO_RX = 0x600    # client -> server, + node id
+COB_HEARTBEAT = 0x700  # + node id
+
+NMT_START = 0x01
+NMT_STOP = 0x02
+NMT_PRE_OPERATIONAL = 0x80
+NMT_RESET_NODE = 0x81
+NMT_RESET_COMMUNICATION = 0x82
+
+HB_BOOTUP = 0x00
+HB_STOPPED = 0x04
+HB_OPERATIONAL = 0x05
+HB_PRE_OPERATIONAL = 0x7F
+
+EMCY_ERROR_RESET = 0x0000
+EMCY_HEARTBEAT_LOSS = 0x8130
+EMCY_CAN_ERROR_PASSIVE = 0x8120
+EMCY_CAN_BUS_OFF = 0x8140
+
+EMCY_TEXT = {
+    0x0000: "error reset / no error",
+    0x1000: "generic error",
+    0x2310: "continuous over-current",
+    0x2320: "short circuit",
+    0x3210: "DC link over-voltage",
+    0x3220: "DC link under-voltage",
+    0x4210: "excess temperature device",
+    0x5113: "supply voltage low",
+    0x7305: "incremental encoder 1 broken",
+    0x8110: "CAN overrun (objects lost)",
+    0x8120: "CAN in error passive mode",
+    0x8130: "life guard or heartbeat error",
+    0x8140: "recovered from bus off",
+    0x8210: "PDO not processed due to length error",
+    0x8611: "following error",
+    0xFF00: "device specific",
+}
+
+
+def emcy_text(code: int) -> str:
+    """Readable text for an EMCY / 603Fh error code (exact match, else by class)."""
+    if code in EMCY_TEXT:
+        return EMCY_TEXT[code]
+    classes = {0x1: "generic", 0x2: "current", 0x3: "voltage", 0x4: "temperature", 0x5: "device hardware",
+               0x6: "device software", 0x7: "additional modules", 0x8: "monitoring / communication",
+               0x9: "external error", 0xF: "additional functions"}
+    return f"{classes.get(code >> 12, 'unknown')} error 0x{code:04X}"
+
+
+# ---------------------------------------------------------------------------------------------
+# Power state machine
+# ---------------------------------------------------------------------------------------------
+class State(enum.Enum):
+    """CiA 402 drive states, decoded from the statusword (mask, value)."""
+
+    NOT_READY_TO_SWITCH_ON = "not ready to switch on"
+    SWITCH_ON_DISABLED = "switch on disabled"
+    READY_TO_SWITCH_ON = "ready to switch on"
+    SWITCHED_ON = "switched on"
+    OPERATION_ENABLED = "operation enabled"
+    QUICK_STOP_ACTIVE = "quick stop active"
+    FAULT_REACTION_ACTIVE = "fault reaction active"
+    FAULT = "fault"
+    UNKNOWN = "unknown"
+
+
+# Small integer codes of the states (for logs and rerun state lanes).
+STATE_CODE = {s: i for i, s in enumerate(State)}
+
+_STATUS_PATTERNS = (
+    (0x4F, 0x00, State.NOT_READY_TO_SWITCH_ON),
+    (0x4F, 0x40, State.SWITCH_ON_DISABLED),
+    (0x6F, 0x21, State.READY_TO_SWITCH_ON),
+    (0x6F, 0x23, State.SWITCHED_ON),
+    (0x6F, 0x27, State.OPERATION_ENABLED),
+    (0x6F, 0x07, State.QUICK_STOP_ACTIVE),
+    (0x4F, 0x0F, State.FAULT_REACTION_ACTIVE),
+    (0x4F, 0x08, State.FAULT),
+)
+
+# Statusword bits
+SW_READY_TO_SWITCH_ON = 1 << 0
+SW_SWITCHED_ON = 1 << 1
+SW_OPERATION_ENABLED = 1 << 2
+SW_FAULT = 1 << 3
+SW_VOLTAGE_ENABLED = 1 << 4
+SW_QUICK_STOP = 1 << 5          # active low
+SW_SWITCH_ON_DISABLED = 1 << 6
+SW_WARNING = 1 << 7
+SW_REMOTE = 1 << 9
+SW_TARGET_REACHED = 1 << 10
+SW_INTERNAL_LIMIT = 1 << 11
+SW_DRIVE_FOLLOWS_COMMAND = 1 << 12  # CST: target torque is followed
+
+
+def decode_statusword(statusword: int) -> State:
+    for mask, value, state in _STATUS_PATTERNS:
+        if statusword & mask == value:
+            return state
+    return State.UNKNOWN
+
+
+# The statusword a drive reports in each state (bits 0-6; bit 4 voltage enabled once switched on).
+STATUSWORD_OF = {
+    State.NOT_READY_TO_SWITCH_ON: 0x0000,
+    State.SWITCH_ON_DISABLED: 0x0040,
+    State.READY_TO_SWITCH_ON: 0x0021,
+    State.SWITCHED_ON: 0x0023,
+    State.OPERATION_ENABLED: 0x0027,
+    State.QUICK_STOP_ACTIVE: 0x0007,
+    State.FAULT_REACTION_ACTIVE: 0x000F,
+    State.FAULT: 0x0008,
+}
+
+
+class Command(enum.Enum):
+    """Controlword commands: (mask, value) to recognise, and the word a master sends."""
+
+    SHUTDOWN = (0x87, 0x06, 0x0006)
+    SWITCH_ON = (0x8F, 0x07, 0x0007)
+    ENABLE_OPERATION = (0x8F, 0x0F, 0x000F)
+    DISABLE_VOLTAGE = (0x82, 0x00, 0x0000)
+    QUICK_STOP = (0x86, 0x02, 0x0002)
+    DISABLE_OPERATION = (0x8F, 0x07, 0x0007)  # same bits as SWITCH_ON; meaning depends on state
+    FAULT_RESET = (0x80, 0x80, 0x0080)        # rising edge of bit 7
+
+    @property
+    def word(self) -> int:
+        return self.value[2]
+
+
+CW_FAULT_RESET_BIT = 0x80
+CW_HALT_BIT = 0x100
+
+
+def decode_controlword(cw: int) -> Command | None:
+    """Command carried by a controlword (fault reset needs the edge; caller checks bit 7)."""
+    if cw & 0x80:
+        return Command.FAULT_RESET
+    for cmd in (Command.ENABLE_OPERATION, Command.SWITCH_ON, Command.SHUTDOWN, Command.QUICK_STOP, Command.DISABLE_VOLTAGE):
+        mask, value, _ = cmd.value
+        if cw & mask == value:
+            return cmd
+    return None
+
+
+# Device-side transition table: (state, command) -> (next state, transition number).
+# Transition numbers as in CiA 402 figure "State machine" (0, 1 automatic; 13, 14 on fault).
+TRANSITIONS: dict[tuple[State, Command], tuple[State, int]] = {
+    (State.SWITCH_ON_DISABLED, Command.SHUTDOWN): (State.READY_TO_SWITCH_ON, 2),
+    (State.READY_TO_SWITCH_ON, Command.SWITCH_ON): (State.SWITCHED_ON, 3),
+    (State.READY_TO_SWITCH_ON, Command.ENABLE_OPERATION): (State.OPERATION_ENABLED, 3),  # 3 + 4 in one step (allowed by many drives)
+    (State.SWITCHED_ON, Command.ENABLE_OPERATION): (State.OPERATION_ENABLED, 4),
+    (State.OPERATION_ENABLED, Command.SWITCH_ON): (State.SWITCHED_ON, 5),  # disable operation
+    (State.SWITCHED_ON, Command.SHUTDOWN): (State.READY_TO_SWITCH_ON, 6),
+    (State.READY_TO_SWITCH_ON, Command.DISABLE_VOLTAGE): (State.SWITCH_ON_DISABLED, 7),
+    (State.READY_TO_SWITCH_ON, Command.QUICK_STOP): (State.SWITCH_ON_DISABLED, 7),
+    (State.OPERATION_ENABLED, Command.SHUTDOWN): (State.READY_TO_SWITCH_ON, 8),
+    (State.OPERATION_ENABLED, Command.DISABLE_VOLTAGE): (State.SWITCH_ON_DISABLED, 9),
+    (State.SWITCHED_ON, Command.DISABLE_VOLTAGE): (State.SWITCH_ON_DISABLED, 10),
+    (State.SWITCHED_ON, Command.QUICK_STOP): (State.SWITCH_ON_DISABLED, 10),
+    (State.OPERATION_ENABLED, Command.QUICK_STOP): (State.QUICK_STOP_ACTIVE, 11),
+    (State.QUICK_STOP_ACTIVE, Command.DISABLE_VOLTAGE): (State.SWITCH_ON_DISABLED, 12),
+    (State.QUICK_STOP_ACTIVE, Command.ENABLE_OPERATION): (State.OPERATION_ENABLED, 16),
+    (State.FAULT, Command.FAULT_RESET): (State.SWITCH_ON_DISABLED, 15),
+}
+# 0: start -> NOT_READY_TO_SWITCH_ON (automatic), 1: -> SWITCH_ON_DISABLED (automatic),
+# 13: any -> FAULT_REACTION_ACTIVE on a fault, 14: FAULT_REACTION_ACTIVE -> FAULT (automatic).
+
+
+def next_command_towards_enabled(state: State, last_controlword: int) -> int:
+    """Master side: the one controlword to send this cycle to move towards Operation Enabled.
+
+    Never blocks; called once per cycle. Fault reset needs a rising edge of bit 7, so after a
+    word with bit 7 set the next is 0 (and vice versa).
+    """
+    if state is State.FAULT:
+        return 0x0000 if last_controlword & CW_FAULT_RESET_BIT else Command.FAULT_RESET.word
+    if state is State.SWITCH_ON_DISABLED:
+        return Command.SHUTDOWN.word           # transition 2
+    if state is State.READY_TO_SWITCH_ON:
+        return Command.SWITCH_ON.word          # transition 3
+    if state in (State.SWITCHED_ON, State.OPERATION_ENABLED):
+        return Command.ENABLE_OPERATION.word   # transition 4 (hold once enabled)
+    if state is State.QUICK_STOP_ACTIVE:
+        return Command.DISABLE_VOLTAGE.word    # transition 12, then start again
+    return Command.SHUTDOWN.word  # NOT_READY / FAULT_REACTION_ACTIVE / UNKNOWN: wait, harmless
