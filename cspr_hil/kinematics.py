@@ -1,0 +1,123 @@
+"""Cable kinematics of the 3-cable suspended robot (paper Eq. 1 and Eq. 3).
+
+Conventions (facts.md): u_i = (p - A_i) / ||p - A_i|| points from anchor i to the load;
+V(p) = [u_1 u_2 u_3] (columns); rho_i = ||p - A_i||; theta_i = (rho_i0 - rho_i) / r_i (a
+positive motor rotation winds cable in). Everything is pure: arrays in, arrays out.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import KinematicsError
+
+
+def cable_lengths(anchors: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """rho_i = ||p - A_i|| for one pose p (3,) -> (3,), or many poses (n, 3) -> (n, 3)."""
+    p = np.asarray(p, dtype=float)
+    d = p[..., None, :] - anchors  # (..., 3 anchors, 3 coords)
+    return np.sqrt(np.einsum("...ij,...ij->...i", d, d))
+
+
+def unit_vectors(anchors: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rho, V): cable lengths (3,) and V(p) (3x3, column i = u_i) of Eq. 8."""
+    d = np.asarray(p, dtype=float) - anchors  # rows: p - A_i
+    rho = np.sqrt((d * d).sum(axis=1))
+    if np.any(rho < 1e-9):
+        raise KinematicsError(f"load at {p} coincides with an anchor: cable direction undefined")
+    return rho, (d / rho[:, None]).T
+
+
+def static_tensions(V: np.ndarray, mass_kg: float, gravity: np.ndarray) -> np.ndarray:
+    """Tensions holding the load still: V(p) T = m g (facts.md sign convention)."""
+    return np.linalg.solve(V, mass_kg * gravity)
+
+
+class CableKinematics:
+    """Forward/inverse kinematics for fixed anchors, drum radii and cable offsets rho_0 (Eq. 3).
+
+    The trilateration frame is precomputed once (it does not depend on the pose); forward
+    kinematics is then a closed-form sphere intersection taking the branch below the anchor
+    plane (on the side gravity pulls to).
+    """
+
+    def __init__(self, anchors: np.ndarray, drum_radius_m: np.ndarray, rho0_m: np.ndarray,
+                 down: np.ndarray = np.array([0.0, 0.0, -1.0]), min_height_m: float = 1e-3,
+                 max_condition: float = 1e4):
+        a = np.asarray(anchors, dtype=float)
+        self.anchors = a
+        self.r = np.asarray(drum_radius_m, dtype=float)
+        self.rho0 = np.asarray(rho0_m, dtype=float)
+        ex = a[1] - a[0]
+        self._d = float(np.linalg.norm(ex))
+        ex /= self._d
+        w = a[2] - a[0]
+        self._i = float(ex @ w)
+        ey = w - self._i * ex
+        self._j = float(np.linalg.norm(ey))
+        if self._j < 1e-9:
+            raise KinematicsError("anchors are collinear: forward kinematics undefined")
+        ey /= self._j
+        ez = np.cross(ex, ey)
+        if ez @ np.asarray(down, dtype=float) < 0:
+            ez = -ez  # the branch below the anchor plane
+        self._frame = np.stack([ex, ey, ez])  # rows
+        self._min_h2 = min_height_m ** 2
+        self._max_cond = max_condition
+
+    @classmethod
+    def from_home(cls, anchors, drum_radius_m, home_m, **kw) -> "CableKinematics":
+        """Offsets rho_0 such that theta = 0 at the home pose (the gateway zeroes there)."""
+        return cls(anchors, drum_radius_m, cable_lengths(np.asarray(anchors, float), home_m), **kw)
+
+    # ----- Eq. 3 -----
+    def motor_angles(self, p: np.ndarray) -> np.ndarray:
+        """theta_i = (rho_i0 - ||p - A_i||) / r_i (Eq. 3); p (3,) or (n, 3)."""
+        return (self.rho0 - cable_lengths(self.anchors, p)) / self.r
+
+    def lengths_from_angles(self, theta: np.ndarray) -> np.ndarray:
+        return self.rho0 - self.r * np.asarray(theta, dtype=float)
+
+    # ----- forward kinematics -----
+    def position_from_lengths(self, rho: np.ndarray) -> np.ndarray:
+        """Closed-form intersection of the three spheres |p - A_i| = rho_i (below the anchors)."""
+        r1, r2, r3 = float(rho[0]), float(rho[1]), float(rho[2])
+        d, i, j = self._d, self._i, self._j
+        x = (r1 * r1 - r2 * r2 + d * d) / (2.0 * d)
+        y = (r1 * r1 - r3 * r3 + i * i + j * j) / (2.0 * j) - (i / j) * x
+        z2 = r1 * r1 - x * x - y * y
+        if not np.isfinite(z2) or z2 < self._min_h2:
+            raise KinematicsError(
+                f"cable lengths {np.round(rho, 6)} m put the load in or above the anchor plane "
+                f"(height^2 = {z2:.3g} m^2): forward kinematics is singular; check encoder zero and cable lengths")
+        f = self._frame
+        z = np.sqrt(z2)
+        return self.anchors[0] + x * f[0] + y * f[1] + z * f[2]
+
+    def position_from_angles(self, theta: np.ndarray) -> np.ndarray:
+        return self.position_from_lengths(self.lengths_from_angles(theta))
+
+    def velocity_from_speeds(self, p: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
+        """Velocity FK: rho_dot = V(p)^T p_dot and rho_dot = -r theta_dot, so p_dot = V^-T rho_dot."""
+        _, V = unit_vectors(self.anchors, p)
+        c = np.linalg.cond(V)
+        if c > self._max_cond:
+            raise KinematicsError(f"cable directions nearly coplanar at {np.round(p, 4)} (cond {c:.3g}): velocity FK singular")
+        return np.linalg.solve(V.T, -self.r * np.asarray(theta_dot, dtype=float))
+
+    def motor_speeds(self, p: np.ndarray, p_dot: np.ndarray) -> np.ndarray:
+        """theta_dot = -(V^T p_dot) / r."""
+        _, V = unit_vectors(self.anchors, p)
+        return -(V.T @ np.asarray(p_dot, dtype=float)) / self.r
+
+    def reference_motor_motion(self, p: np.ndarray, v: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Analytic inverse kinematics of a trajectory (n, 3) -> theta, theta_dot, theta_ddot (n, 3).
+
+        rho_dot = u . v, rho_ddot = u . a + (|v|^2 - (u . v)^2) / rho; theta = (rho0 - rho) / r.
+        """
+        p, v, a = (np.atleast_2d(np.asarray(x, dtype=float)) for x in (p, v, a))
+        d = p[:, None, :] - self.anchors[None]          # (n, 3, 3)
+        rho = np.linalg.norm(d, axis=2)                  # (n, 3)
+        u = d / rho[..., None]
+        rho_dot = np.einsum("nij,nj->ni", u, v)
+        rho_ddot = np.einsum("nij,nj->ni", u, a) + ((v * v).sum(axis=1)[:, None] - rho_dot ** 2) / rho
+        return (self.rho0 - rho) / self.r, -rho_dot / self.r, -rho_ddot / self.r

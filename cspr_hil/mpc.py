@@ -1,0 +1,312 @@
+"""Position-dependent MPC for the cable tensions (paper Section 3.1, Eq. 7-21).
+
+Two formulations share one QP machinery:
+
+* :class:`MpcEi` — the paper's MPC with embedded integrator: augmented state
+  chi = [Delta chi_d; y] (Eq. 13), chi_d = [p_dot; p], decision Delta T_Nc (Eq. 21).
+* :class:`ClassicalMpc` — the comparison of Test 3: state chi_d, the tensions themselves as
+  decision variables weighted by R (the paper's R_dT applied to T), gravity in the prediction.
+
+Pose dependence (facts.md): B(p) = B0 G(p) with G(p) = V(p)/m, so every prediction matrix is
+Phi(p) = Phi0 blockdiag(G(p)); F, Phi0, Phi0^T R_Y Phi0 and Phi0^T R_Y are built once, and each
+step only forms 3x3 products. Everything that does not depend on the pose (the reference terms
+of the gradient for every sample) is precomputed by :meth:`prepare`.
+
+Options of issue 6 (all off for the paper's formulation): reference preview (Y_des from
+r(k+1..k+N_p) instead of Eq. 19), tension feedforward (tensions the reference needs from V(r)
+and its acceleration; the MPC computes the correction, the bounds of Eq. 20 apply to the total),
+exact ZOH discretisation instead of Eq. 10, delay compensation (plan from the state predicted
+one cycle ahead with the setpoint already sent), and the motor inertia J/r^2 in the load model
+(G(p) = (m I + V W V^T)^-1 V).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import ControllerConfig, RigConfig
+from .kinematics import unit_vectors
+from .qp import QpStatus, make_solver
+
+
+@dataclass
+class MpcResult:
+    """One step's outcome. ``tension_N`` is the commanded total tension (a view: copy to keep).
+    When ``ok`` is False it holds the previous command (hold-last), flagged by ``status``."""
+
+    tension_N: np.ndarray
+    status: QpStatus
+    ok: bool
+    solve_us: float
+    step_us: float
+    iterations: int
+
+
+def discretise(period_s: float, method: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A_d, B0_d, Ba_d) for chi_d = [p_dot; p]: Eq. 10 (Euler) or exact zero-order hold.
+
+    The tension input enters as B_d(p) = B0_d G(p) (G = V/m); Ba_d maps a known acceleration
+    (gravity, feedforward) into the state."""
+    Ts = period_s
+    I3, Z3 = np.eye(3), np.zeros((3, 3))
+    Ac = np.block([[Z3, Z3], [I3, Z3]])
+    Ad = np.eye(6) + Ts * Ac                       # exact for the double integrator too
+    if method == "euler":
+        Ba = np.vstack([Ts * I3, Z3])              # Eq. 10: B_d = Ts B_c
+    elif method == "zoh":
+        Ba = np.vstack([Ts * I3, 0.5 * Ts * Ts * I3])
+    else:
+        raise ValueError(f"unknown discretisation {method!r}")
+    return Ad, -Ba, Ba
+
+
+def _powers(A: np.ndarray, n: int) -> list[np.ndarray]:
+    out = [np.eye(A.shape[0])]
+    for _ in range(n):
+        out.append(out[-1] @ A)
+    return out
+
+
+def prediction_matrices(A: np.ndarray, B: np.ndarray, C: np.ndarray, Np: int, Nc: int) -> tuple[np.ndarray, np.ndarray]:
+    """F and Phi of Eq. 17 by the textbook construction (used once at set-up, and by the naive
+    benchmark every step): F = [CA; ...; CA^Np], Phi_ij = C A^(i-j) B for i >= j."""
+    ny, nu = C.shape[0], B.shape[1]
+    P = _powers(A, Np)
+    F = np.vstack([C @ P[i] for i in range(1, Np + 1)])
+    Phi = np.zeros((ny * Np, nu * Nc))
+    for i in range(Np):
+        for j in range(min(i + 1, Nc)):
+            Phi[ny * i:ny * (i + 1), nu * j:nu * (j + 1)] = C @ P[i - j] @ B
+    return F, Phi
+
+
+class _TensionMpc:
+    """Shared machinery: pose-dependent input gain G(p), QP in place, bounds, status."""
+
+    uses_increments = True
+
+    def __init__(self, cfg: ControllerConfig, rig: RigConfig):
+        self.cfg = cfg
+        self.Np, self.Nc = cfg.prediction_horizon, cfg.control_horizon
+        self.Ts = cfg.period_s
+        self.anchors = rig.anchors.copy()
+        self.m = rig.load.mass_kg
+        self.g = rig.gravity
+        self.J = np.asarray(rig.motors.inertia_kgm2, dtype=float)
+        self.r = np.asarray(rig.motors.drum_radius_m, dtype=float)
+        self.W = self.J / self.r ** 2
+        self.t_min, self.t_max = rig.cables.tension_min_N, rig.cables.tension_max_N
+        n = 3 * self.Nc
+        self.n = n
+        self.H = np.zeros((n, n), order="F")
+        self.c = np.zeros(n)
+        self.x_l = np.zeros(n)
+        self.x_u = np.zeros(n)
+        self.Gb = np.zeros((n, n))
+        self.Rw = cfg.weight_increment * np.eye(n)
+        if self.Nc > 1:
+            self.Gsum = np.kron(np.tril(np.ones((self.Nc, self.Nc))), np.eye(3))
+            self.h_l = np.zeros(n)
+            self.h_u = np.zeros(n)
+        else:
+            self.Gsum = self.h_l = self.h_u = None
+        self.solver = make_solver(cfg.solver, n, self.Gsum)
+        self.tension_N = np.zeros(3)      # last command (total)
+        self._kref = None
+        self._tff = None
+
+    # ----- pose-dependent part -------------------------------------------------------------
+    def input_gain(self, p: np.ndarray) -> np.ndarray:
+        """G(p): load acceleration per newton of tension, B_c(p) = [-G(p); 0] (Eq. 8)."""
+        _, V = unit_vectors(self.anchors, p)
+        if self.cfg.motor_inertia_in_model:
+            return np.linalg.solve(self.m * np.eye(3) + (V * self.W) @ V.T, V)
+        return V / self.m
+
+    def _fill_H(self, Gp: np.ndarray) -> None:
+        """H = blockdiag(G)^T G0 blockdiag(G) + R (Eq. 18), written into the F-ordered buffer."""
+        if self.Nc == 1:
+            self.H[:, :] = Gp.T @ self.G0 @ Gp + self.Rw
+            return
+        for j in range(self.Nc):
+            self.Gb[3 * j:3 * j + 3, 3 * j:3 * j + 3] = Gp
+        self.H[:, :] = self.Gb.T @ self.G0 @ self.Gb + self.Rw
+
+    def _solve(self, t0_ns: int) -> MpcResult:
+        s0 = time.perf_counter_ns()
+        if self.Nc == 1:
+            status = self.solver.solve(self.H, self.c, self.x_l, self.x_u)
+        else:
+            status = self.solver.solve(self.H, self.c, self.x_l, self.x_u, self.h_l, self.h_u)
+        s1 = time.perf_counter_ns()
+        ok = status is QpStatus.SOLVED
+        if ok:
+            self._accept(self.solver.x)
+        return MpcResult(self.tension_N, status, ok, (s1 - s0) / 1e3, (time.perf_counter_ns() - t0_ns) / 1e3, self.solver.iterations)
+
+
+class MpcEi(_TensionMpc):
+    """MPC with embedded integrator (Eq. 11-21), options of issue 6."""
+
+    def __init__(self, cfg: ControllerConfig, rig: RigConfig):
+        super().__init__(cfg, rig)
+        Ad, B0d, Bad = discretise(self.Ts, cfg.discretisation)
+        Cd = np.hstack([np.zeros((3, 3)), np.eye(3)])
+        # augmented model, Eq. 15
+        self.A = np.block([[Ad, np.zeros((6, 3))], [Cd @ Ad, np.eye(3)]])
+        self.B0 = np.vstack([B0d, Cd @ B0d])
+        self.Ba = np.vstack([Bad, Cd @ Bad])
+        self.C = np.hstack([np.zeros((3, 6)), np.eye(3)])
+        self.F, self.Phi0 = prediction_matrices(self.A, self.B0, self.C, self.Np, self.Nc)
+        _, self.Phia = prediction_matrices(self.A, self.Ba, self.C, self.Np, self.Np)
+        wy = cfg.weight_output
+        self.K = wy * self.Phi0.T                      # Phi0^T R_Y (R_Y = w_y I)
+        self.G0 = self.K @ self.Phi0                   # Phi0^T R_Y Phi0
+        self.KF = self.K @ self.F
+        self.Fdes = np.tile(np.eye(3), (self.Np, 1))   # Eq. 19
+        self.KFdes = self.K @ self.Fdes
+        self.chi = np.zeros(9)
+        self.prev_vp = np.zeros(6)
+        self.t_fb = np.zeros(3)        # feedback part of the tension (all of it without ff)
+        self.d_t_fb_last = np.zeros(3)
+
+    def prepare(self, ref_pos: np.ndarray, ref_acc: np.ndarray) -> None:
+        """Precompute the pose-independent gradient terms for every sample k of a reference
+        sampled at the control period (rows k = 0..n-1; the last row is repeated beyond)."""
+        n = ref_pos.shape[0]
+        Np = self.Np
+        ext = lambda a: np.vstack([a, np.repeat(a[-1:], Np + 2, axis=0)])  # noqa: E731
+        pos, acc = ext(np.asarray(ref_pos, float)), ext(np.asarray(ref_acc, float))
+        if self.cfg.reference_preview:
+            idx = np.arange(n)[:, None] + np.arange(1, Np + 1)[None, :]  # r(k+1..k+Np)
+            Ydes = pos[idx].reshape(n, 3 * Np)
+            kref = Ydes @ self.K.T
+        else:
+            kref = pos[:n] @ self.KFdes.T                                  # K F_des r(k)
+        self._tff = np.zeros((n + Np + 2, 3))
+        self._dacc = np.zeros((n + Np + 2, 3))
+        if self.cfg.tension_feedforward:
+            d = pos[:, None, :] - self.anchors[None]
+            U = d / np.linalg.norm(d, axis=2)[..., None]                   # (n, cable, xyz)
+            # V(r) T_ff = m (g - a_ref): static + inertial tensions of the reference
+            self._tff[:] = np.linalg.solve(np.transpose(U, (0, 2, 1)), self.m * (self.g - acc)[..., None])[..., 0]
+            self._dacc[1:] = np.diff(acc, axis=0)
+            # known future acceleration increments Delta a_ff(k..k+Np-1) enter the prediction
+            idx = np.arange(n)[:, None] + np.arange(Np)[None, :]
+            kref = kref - (self._dacc[idx].reshape(n, 3 * Np) @ self.Phia.T) @ self.K.T
+        self._kref = np.ascontiguousarray(kref)
+        self._n = n
+
+    def reset(self, p: np.ndarray, v: np.ndarray, tension_N: np.ndarray) -> None:
+        """Start at rest-like state: chi_d(k-1) = chi_d(k) and T(k-1) = ``tension_N``."""
+        self.prev_vp[0:3], self.prev_vp[3:6] = v, p
+        self.tension_N[:] = tension_N
+        tff0 = self._tff[0] if self._tff is not None else np.zeros(3)
+        self.t_fb[:] = np.asarray(tension_N) - tff0
+        self.d_t_fb_last[:] = 0.0
+
+    def step(self, k: int, p: np.ndarray, v: np.ndarray) -> MpcResult:
+        """One receding-horizon step from the measured p, p_dot at sample k (Eq. 16-21)."""
+        t0 = time.perf_counter_ns()
+        chi = self.chi
+        chi[0:3] = v - self.prev_vp[0:3]
+        chi[3:6] = p - self.prev_vp[3:6]
+        chi[6:9] = p
+        self.prev_vp[0:3], self.prev_vp[3:6] = v, p
+        Gp = self.input_gain(p)
+        kk = min(k, self._n - 1)
+        if self.cfg.delay_compensation:
+            # the setpoint sent last cycle acts during [k, k+1]: plan from chi(k+1)
+            chi[:] = self.A @ chi + self.B0 @ (Gp @ self.d_t_fb_last) + self.Ba @ self._dacc[kk]
+            kk = min(kk + 1, self._n - 1)
+        self._fill_H(Gp)
+        # c = -blockdiag(G)^T (K Y_des - K F chi)   (gradient of Eq. 18)
+        g = self._kref[kk] - self.KF @ chi
+        if self.Nc == 1:
+            self.c[:] = -(Gp.T @ g)
+        else:
+            self.c[:] = -(self.Gb.T @ g)
+        # Eq. 20 on the total tension T = T_ff + T_fb(k-1) + sum(Delta T)
+        base = self.t_fb
+        if self.Nc == 1:
+            self.x_l[:] = self.t_min - self._tff[kk] - base
+            self.x_u[:] = self.t_max - self._tff[kk] - base
+        else:
+            tff = self._tff[kk:kk + self.Nc].ravel()
+            self.h_l[:] = self.t_min - tff - np.tile(base, self.Nc)
+            self.h_u[:] = self.t_max - tff - np.tile(base, self.Nc)
+            span = (self.t_max - self.t_min) * (self.Nc + 1)
+            self.x_l[:] = -span
+            self.x_u[:] = span
+        self._kk = kk
+        return self._solve(t0)
+
+    def _accept(self, x: np.ndarray) -> None:
+        d = x[0:3]
+        self.t_fb += d
+        self.d_t_fb_last[:] = d
+        self.tension_N[:] = self._tff[self._kk] + self.t_fb
+
+
+class ClassicalMpc(_TensionMpc):
+    """Classical MPC (paper Test 3): chi_d = [p_dot; p], decision T held after N_c samples,
+    cost (Y_des - Y)^T R_Y (Y_des - Y) + T^T R T, gravity in the prediction."""
+
+    def __init__(self, cfg: ControllerConfig, rig: RigConfig):
+        super().__init__(cfg, rig)
+        Ad, B0d, Bad = discretise(self.Ts, cfg.discretisation)
+        Cd = np.hstack([np.zeros((3, 3)), np.eye(3)])
+        Np, Nc = self.Np, self.Nc
+        self.A, self.C = Ad, Cd
+        P = _powers(Ad, Np)
+        self.F = np.vstack([Cd @ P[i] for i in range(1, Np + 1)])
+        self.Phi0 = np.zeros((3 * Np, 3 * Nc))
+        gam = np.zeros(3 * Np)
+        for i in range(Np):
+            for j in range(i + 1):
+                blk = Cd @ P[i - j]
+                col = min(j, Nc - 1)                   # input held after the control horizon
+                self.Phi0[3 * i:3 * i + 3, 3 * col:3 * col + 3] += blk @ B0d
+                gam[3 * i:3 * i + 3] += blk @ (Bad @ self.g)
+        self.Gamma = gam
+        self.K = cfg.weight_output * self.Phi0.T
+        self.G0 = self.K @ self.Phi0
+        self.KF = self.K @ self.F
+        self.KFdes = self.K @ np.tile(np.eye(3), (Np, 1))
+        self.x6 = np.zeros(6)
+
+    def prepare(self, ref_pos: np.ndarray, ref_acc: np.ndarray) -> None:
+        pos = np.asarray(ref_pos, float)
+        self._kref = pos @ self.KFdes.T - self.K @ self.Gamma
+        self._n = pos.shape[0]
+        self._tff = np.zeros((self._n + self.Np + 2, 3))
+
+    def reset(self, p, v, tension_N) -> None:
+        self.tension_N[:] = tension_N
+
+    def step(self, k: int, p: np.ndarray, v: np.ndarray) -> MpcResult:
+        t0 = time.perf_counter_ns()
+        self.x6[0:3], self.x6[3:6] = v, p
+        Gp = self.input_gain(p)
+        self._fill_H(Gp)
+        g = self._kref[min(k, self._n - 1)] - self.KF @ self.x6
+        self.c[:] = -(Gp.T @ g) if self.Nc == 1 else -(self.Gb.T @ g)
+        self.x_l[:] = self.t_min
+        self.x_u[:] = self.t_max
+        if self.Nc > 1:
+            # absolute tensions: the running-sum matrix is not needed; keep the bounds loose
+            self.h_l[:] = -1e9
+            self.h_u[:] = 1e9
+        return self._solve(t0)
+
+    def _accept(self, x: np.ndarray) -> None:
+        self.tension_N[:] = x[0:3]
+
+
+def make_controller(cfg: ControllerConfig, rig: RigConfig):
+    """The controller a profile names: ``embedded-integrator`` (MPC-EI) or ``classical``."""
+    if cfg.formulation == "classical":
+        return ClassicalMpc(cfg, rig)
+    return MpcEi(cfg, rig)

@@ -1,0 +1,258 @@
+"""Reference trajectories (facts.md scenarios) and their geometric paths.
+
+A :class:`Reference` samples position, velocity and acceleration at any time; its ``path``
+is the geometric curve used for the contour error (distance to the path, not to the point of
+the same instant). Paths answer distances exactly (segment, circle) or by projection onto the
+segments of a finely sampled polyline.
+"""
+from __future__ import annotations
+
+import csv
+from abc import ABC, abstractmethod
+from pathlib import Path as FsPath
+from typing import Callable
+
+import numpy as np
+
+from .config import ScenarioConfig
+from .errors import TrajectoryError
+
+
+# ---------------------------------------------------------------------------------------------
+# geometric paths
+# ---------------------------------------------------------------------------------------------
+class Path(ABC):
+    @abstractmethod
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance of each point (n, 3) to the path."""
+
+    @abstractmethod
+    def polyline(self, n: int = 512) -> np.ndarray:
+        """Points along the path, for plots and telemetry."""
+
+
+class SegmentPath(Path):
+    def __init__(self, a, b):
+        self.a, self.b = np.asarray(a, float), np.asarray(b, float)
+
+    def distance(self, points):
+        p = np.atleast_2d(points)
+        d = self.b - self.a
+        L2 = float(d @ d)
+        if L2 == 0.0:
+            return np.linalg.norm(p - self.a, axis=1)
+        s = np.clip((p - self.a) @ d / L2, 0.0, 1.0)
+        return np.linalg.norm(p - (self.a + s[:, None] * d), axis=1)
+
+    def polyline(self, n=2):
+        return np.linspace(self.a, self.b, max(n, 2))
+
+
+class CirclePath(Path):
+    """Circle of ``radius`` about ``centre`` in the plane with unit ``normal``."""
+
+    def __init__(self, centre, radius, normal=(0.0, 0.0, 1.0)):
+        self.c = np.asarray(centre, float)
+        self.R = float(radius)
+        nrm = np.asarray(normal, float)
+        self.n = nrm / np.linalg.norm(nrm)
+        e1 = np.cross(self.n, [0.0, 1.0, 0.0] if abs(self.n[1]) < 0.9 else [1.0, 0.0, 0.0])
+        self.e1 = e1 / np.linalg.norm(e1)
+        self.e2 = np.cross(self.n, self.e1)
+
+    def distance(self, points):
+        d = np.atleast_2d(points) - self.c
+        h = d @ self.n
+        inplane = np.linalg.norm(d - h[:, None] * self.n, axis=1)
+        return np.hypot(inplane - self.R, h)
+
+    def polyline(self, n=512):
+        a = np.linspace(0, 2 * np.pi, n)
+        return self.c + self.R * (np.cos(a)[:, None] * self.e1 + np.sin(a)[:, None] * self.e2)
+
+
+class PolylinePath(Path):
+    """Projection onto the segments of a polyline (exact for the polyline; sample finely)."""
+
+    def __init__(self, vertices):
+        v = np.asarray(vertices, float)
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(v, axis=0), axis=1) > 0])
+        self.v = v[keep]
+
+    def distance(self, points, chunk: int = 64):
+        p = np.atleast_2d(points)
+        v = self.v
+        if len(v) == 1:
+            return np.linalg.norm(p - v[0], axis=1)
+        a, d = v[:-1], np.diff(v, axis=0)
+        L2 = (d * d).sum(axis=1)
+        out = np.empty(len(p))
+        for s in range(0, len(p), chunk):
+            q = p[s:s + chunk, None, :]                      # (c, 1, 3)
+            t = np.clip(((q - a) * d).sum(axis=2) / L2, 0.0, 1.0)
+            diff = q - (a + t[..., None] * d)
+            out[s:s + chunk] = np.sqrt((diff * diff).sum(axis=2).min(axis=1))
+        return out
+
+    def polyline(self, n=0):
+        return self.v
+
+
+# ---------------------------------------------------------------------------------------------
+# timing law
+# ---------------------------------------------------------------------------------------------
+def quintic(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """5th-degree rest-to-rest law s = 10 t^3 - 15 t^4 + 6 t^5 on [0, 1] and its derivatives."""
+    t = np.clip(tau, 0.0, 1.0)
+    inside = (tau > 0) & (tau < 1)
+    s = t ** 3 * (10 - 15 * t + 6 * t * t)
+    ds = np.where(inside, 30 * t * t * (1 - t) ** 2, 0.0)
+    dds = np.where(inside, 60 * t * (1 - t) * (1 - 2 * t), 0.0)
+    return s, ds, dds
+
+
+# ---------------------------------------------------------------------------------------------
+# references
+# ---------------------------------------------------------------------------------------------
+class Reference(ABC):
+    name: str
+    duration_s: float
+    path: Path
+
+    @abstractmethod
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, velocity, acceleration (n, 3) at times t (n,)."""
+
+    @property
+    def start_m(self) -> np.ndarray:
+        return self.sample(np.array([0.0]))[0][0]
+
+
+class StepReference(Reference):
+    """Test 1: infeasible on purpose; derivatives are zero (Eq. 22 then carries only r T)."""
+
+    def __init__(self, start, offset, step_time_s, duration_s, name="step"):
+        self.a = np.asarray(start, float)
+        self.b = self.a + np.asarray(offset, float)
+        self.t_step, self.duration_s, self.name = step_time_s, duration_s, name
+        self.path = SegmentPath(self.a, self.b)
+
+    def sample(self, t):
+        t = np.atleast_1d(t)
+        p = np.where((t >= self.t_step)[:, None], self.b, self.a)
+        z = np.zeros_like(p)
+        return p, z, z.copy()
+
+
+class LineReference(Reference):
+    """Test 2: straight line, 5th-degree rest-to-rest law, dwell before and after."""
+
+    def __init__(self, start, offset, move_s, dwell_before_s=0.0, dwell_after_s=0.0, name="line"):
+        self.a = np.asarray(start, float)
+        self.d = np.asarray(offset, float)
+        self.T, self.t0 = move_s, dwell_before_s
+        self.duration_s = dwell_before_s + move_s + dwell_after_s
+        self.name = name
+        self.path = SegmentPath(self.a, self.a + self.d)
+
+    def sample(self, t):
+        t = np.atleast_1d(t)
+        s, ds, dds = quintic((t - self.t0) / self.T)
+        return (self.a + s[:, None] * self.d, (ds / self.T)[:, None] * self.d, (dds / self.T ** 2)[:, None] * self.d)
+
+
+class CircleReference(Reference):
+    """Test 3: one turn of a horizontal circle about ``centre`` starting at centre + [R, 0, 0],
+    angle by a 5th-degree timing law over ``move_s``."""
+
+    def __init__(self, centre, radius, move_s, dwell_before_s=0.0, dwell_after_s=0.0, name="circle"):
+        self.c, self.R = np.asarray(centre, float), float(radius)
+        self.T, self.t0 = move_s, dwell_before_s
+        self.duration_s = dwell_before_s + move_s + dwell_after_s
+        self.name = name
+        self.path = CirclePath(self.c, self.R)
+
+    def sample(self, t):
+        t = np.atleast_1d(t)
+        s, ds, dds = quintic((t - self.t0) / self.T)
+        phi, w, al = 2 * np.pi * s, 2 * np.pi * ds / self.T, 2 * np.pi * dds / self.T ** 2
+        c, sn = np.cos(phi), np.sin(phi)
+        z = np.zeros_like(phi)
+        p = self.c + self.R * np.stack([c, sn, z], axis=1)
+        v = self.R * np.stack([-sn * w, c * w, z], axis=1)
+        a = self.R * np.stack([-c * w * w - sn * al, -sn * w * w + c * al, z], axis=1)
+        return p, v, a
+
+
+class FunctionReference(Reference):
+    """Any path given as p(t); velocity and acceleration by central differences."""
+
+    def __init__(self, fn: Callable[[np.ndarray], np.ndarray], duration_s: float, name="function",
+                 h: float = 1e-4, path_samples: int = 20001):
+        self.fn, self.duration_s, self.name, self.h = fn, float(duration_s), name, h
+        tt = np.linspace(0.0, self.duration_s, path_samples)
+        self.path = PolylinePath(self._p(tt))
+
+    def _p(self, t):
+        return np.asarray(self.fn(np.clip(t, 0.0, self.duration_s)), float).reshape(len(t), 3)
+
+    def sample(self, t):
+        t = np.atleast_1d(np.asarray(t, float))
+        h = self.h
+        p0, pp, pm = self._p(t), self._p(t + h), self._p(t - h)
+        return p0, (pp - pm) / (2 * h), (pp - 2 * p0 + pm) / (h * h)
+
+
+class CsvReference(Reference):
+    """Timed points (columns t, x, y, z; header optional) through a C2 cubic spline; velocity
+    and acceleration are the spline's derivatives; the path is the densely sampled spline."""
+
+    def __init__(self, file: str | FsPath, name: str | None = None, path_samples: int = 20001):
+        from scipy.interpolate import CubicSpline  # noqa: PLC0415
+
+        file = FsPath(file)
+        rows = []
+        try:
+            with open(file, newline="") as fh:
+                for lineno, row in enumerate(csv.reader(fh), 1):
+                    if not row or row[0].strip().startswith("#"):
+                        continue
+                    try:
+                        rows.append([float(x) for x in row[:4]])
+                    except ValueError:
+                        if rows or lineno > 1:
+                            raise TrajectoryError(f"{file}:{lineno}: not a number in {row!r}; expected t,x,y,z") from None
+        except OSError as e:
+            raise TrajectoryError(f"{file}: cannot read reference CSV: {e}") from None
+        a = np.asarray(rows, float)
+        if a.ndim != 2 or a.shape[0] < 4 or a.shape[1] != 4:
+            raise TrajectoryError(f"{file}: need at least 4 rows of t,x,y,z")
+        if not np.all(np.isfinite(a)):
+            raise TrajectoryError(f"{file}: non-finite value")
+        if np.any(np.diff(a[:, 0]) <= 0):
+            k = int(np.argmax(np.diff(a[:, 0]) <= 0)) + 2
+            raise TrajectoryError(f"{file}: times must increase strictly (row {k})")
+        self.t0 = a[0, 0]
+        self.duration_s = float(a[-1, 0] - a[0, 0])
+        self.name = name or file.stem
+        self._sp = CubicSpline(a[:, 0] - self.t0, a[:, 1:], bc_type="clamped")
+        self.path = PolylinePath(self._sp(np.linspace(0, self.duration_s, path_samples)))
+
+    def sample(self, t):
+        t = np.clip(np.atleast_1d(t), 0.0, self.duration_s)
+        return self._sp(t), self._sp(t, 1), self._sp(t, 2)
+
+
+def build_reference(sc: ScenarioConfig, home_m) -> Reference:
+    """The reference a scenario describes (start defaults to the rig's home point)."""
+    start = np.asarray(sc.start_m if sc.start_m is not None else home_m, float)
+    name = sc.name or sc.kind
+    if sc.kind == "step":
+        return StepReference(start, sc.offset_m, sc.step_time_s, sc.duration_s, name)
+    if sc.kind == "line":
+        return LineReference(start, sc.offset_m, sc.move_s, sc.dwell_before_s, sc.dwell_after_s, name)
+    if sc.kind == "circle":
+        return CircleReference(start, sc.radius_m, sc.move_s, sc.dwell_before_s, sc.dwell_after_s, name)
+    if sc.kind == "csv":
+        return CsvReference(sc.file, name)
+    raise TrajectoryError(f"unknown scenario kind {sc.kind!r}")

@@ -1,0 +1,464 @@
+"""Clock and fixed-rate scheduling policy of the executive.
+
+* :class:`Clock` is what the scheduler needs: ``now()`` (monotonic seconds) and
+  ``sleep_until(t)``. :class:`MonotonicClock` is the real one (``time.sleep`` to
+  ``t - spin_s``, then busy-wait); :class:`FakeClock` only moves when told to (tests, lockstep).
+* :class:`FixedRateScheduler` keeps the schedule ``deadline_k = t0 + k * period_s`` (computed,
+  never accumulated: no drift) and records per-cycle wake-up lateness, compute time and slack
+  in preallocated arrays.
+* :func:`configure_realtime` applies the best-effort process/thread settings measured to matter
+  (timer slack, SCHED_FIFO, mlockall, gc freeze) and can undo them.
+* :func:`measure_loop` is a benchmark of an empty loop (not a test).
+
+Overrun policy (unit-tested in ``tests/test_timing.py``):
+
+1. A cycle whose work ends after the next deadline (``slack_s < 0``) is *missed*: counted once
+   in ``missed_deadlines``.
+2. The next cycle then starts at once, late, for that deadline (no sleep).
+3. If a wake-up (after a long overrun or a late OS wake-up) is one whole period or more past its
+   deadline, the deadlines whose whole period has already elapsed are *skipped*, each counted
+   in ``missed_deadlines``; the cycle runs for the latest deadline that has passed. So a cycle
+   never starts a whole period or more late, the loop never bursts to catch up, and it stays on
+   the grid ``t0 + k * period_s`` (``index`` is ``k``).
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import math
+import os
+import threading
+import time
+from collections import deque
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from .errors import CsprError
+
+__all__ = [
+    "Clock",
+    "MonotonicClock",
+    "FakeClock",
+    "FixedRateScheduler",
+    "RealtimeSettings",
+    "configure_realtime",
+    "measure_loop",
+]
+
+DEFAULT_SPIN_S = 200e-6
+
+
+# --------------------------------------------------------------------------------------------
+# clocks
+# --------------------------------------------------------------------------------------------
+@runtime_checkable
+class Clock(Protocol):
+    """Monotonic time source the scheduler sleeps on."""
+
+    def now(self) -> float:
+        """Monotonic time, s."""
+        ...
+
+    def sleep_until(self, t: float) -> None:
+        """Return at or after monotonic time ``t`` (at once if ``t`` has passed)."""
+        ...
+
+
+class MonotonicClock:
+    """``time.monotonic`` clock; sleeps with ``time.sleep`` to ``t - spin_s``, then busy-waits.
+
+    The spin removes the OS wake-up latency at the cost of up to ``spin_s`` of one CPU per
+    cycle; ``spin_s = 0`` sleeps only.
+    """
+
+    def __init__(self, spin_s: float = DEFAULT_SPIN_S):
+        spin_s = float(spin_s)
+        if not (math.isfinite(spin_s) and spin_s >= 0.0):
+            raise CsprError(f"MonotonicClock: spin_s must be >= 0 and finite, got {spin_s!r}")
+        self.spin_s = spin_s
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep_until(self, t: float) -> None:
+        monotonic = time.monotonic
+        remaining = t - self.spin_s - monotonic()
+        if remaining > 0.0:
+            time.sleep(remaining)
+        while monotonic() < t:
+            pass
+
+
+class FakeClock:
+    """Clock that moves only by :meth:`sleep_until` and :meth:`advance`.
+
+    ``sleep_until(t)`` jumps to ``max(now, t)`` and then adds a wake-up lateness: the next value
+    queued by :meth:`inject_lateness`, else ``wake_lateness_s``. Not thread-safe.
+    """
+
+    def __init__(self, t0_s: float = 0.0, wake_lateness_s: float = 0.0):
+        self._t = float(t0_s)
+        self.wake_lateness_s = float(wake_lateness_s)
+        self._lateness_queue: deque[float] = deque()
+        self.sleeps = 0
+
+    def now(self) -> float:
+        return self._t
+
+    def sleep_until(self, t: float) -> None:
+        if t > self._t:
+            self._t = t
+        self._t += self._lateness_queue.popleft() if self._lateness_queue else self.wake_lateness_s
+        self.sleeps += 1
+
+    def advance(self, dt_s: float) -> None:
+        """Let ``dt_s`` pass (e.g. a cycle's compute time)."""
+        if not dt_s >= 0.0:
+            raise CsprError(f"FakeClock.advance: time only moves forward, got dt_s={dt_s!r}")
+        self._t += dt_s
+
+    def inject_lateness(self, *lateness_s: float) -> None:
+        """Make the next ``len(lateness_s)`` wake-ups late by these amounts, in order."""
+        for x in lateness_s:
+            if not x >= 0.0:
+                raise CsprError(f"FakeClock.inject_lateness: lateness must be >= 0, got {x!r}")
+            self._lateness_queue.append(float(x))
+
+
+# --------------------------------------------------------------------------------------------
+# scheduler
+# --------------------------------------------------------------------------------------------
+class FixedRateScheduler:
+    """Fixed-period schedule ``deadline_k = t0 + k * period_s`` with per-cycle statistics.
+
+    Each cycle is ``lateness_s = wait_next()``, the work, then ``end_compute()``. ``cycles``
+    counts completed cycles; the first ``capacity`` of them are recorded (later ones are
+    counted, not recorded). For every recorded cycle
+    ``lateness_s + compute_s + slack_s == period_s``. See the module docstring for the
+    overrun policy.
+    """
+
+    def __init__(self, period_s: float, clock: Clock, capacity: int):
+        period_s = float(period_s)
+        if not (math.isfinite(period_s) and period_s > 0.0):
+            raise CsprError(f"FixedRateScheduler: period_s must be positive and finite, got {period_s!r}")
+        if int(capacity) != capacity or capacity < 1:
+            raise CsprError(f"FixedRateScheduler: capacity must be a positive integer, got {capacity!r}")
+        self.period_s = period_s
+        self.clock = clock
+        self.capacity = int(capacity)
+        self._lateness = np.full(self.capacity, np.nan)
+        self._compute = np.full(self.capacity, np.nan)
+        self._slack = np.full(self.capacity, np.nan)
+        self._started = False
+        self._in_cycle = False
+        self._t0 = 0.0
+        self._reset()
+
+    def _reset(self) -> None:
+        self.cycles = 0
+        self.missed_deadlines = 0
+        self.skipped = 0          # deadlines skipped by the last wait_next()
+        self.index = -1           # k of the current (or last) cycle's deadline
+        self.deadline_s = math.nan
+        self._t_wake = math.nan
+
+    def start(self, t0: float | None = None) -> None:
+        """(Re)start the schedule at ``t0`` (default: now) and clear the statistics.
+
+        The first :meth:`wait_next` waits for ``t0`` itself (deadline 0).
+        """
+        self._t0 = self.clock.now() if t0 is None else float(t0)
+        self._reset()
+        self._lateness.fill(np.nan)
+        self._compute.fill(np.nan)
+        self._slack.fill(np.nan)
+        self._started = True
+        self._in_cycle = False
+
+    def wait_next(self) -> float:
+        """Sleep until the next deadline; return the wake-up lateness, s (0 <= it < period_s)."""
+        if not self._started:
+            raise CsprError("FixedRateScheduler.wait_next() called before start(): call start() once before the loop")
+        if self._in_cycle:
+            raise CsprError("FixedRateScheduler.wait_next() called twice without end_compute(): "
+                            "call end_compute() at the end of every cycle's work")
+        period_s = self.period_s
+        k = self.index + 1
+        deadline = self._t0 + k * period_s
+        self.clock.sleep_until(deadline)
+        t_wake = self.clock.now()
+        late = t_wake - deadline
+        skipped = 0
+        if late >= period_s:
+            skipped = int(late // period_s)
+            k += skipped
+            deadline = self._t0 + k * period_s
+            late = t_wake - deadline
+            if late >= period_s:      # float rounding at a boundary
+                skipped += 1
+                k += 1
+                deadline = self._t0 + k * period_s
+                late = t_wake - deadline
+            elif late < 0.0:
+                skipped -= 1
+                k -= 1
+                deadline = self._t0 + k * period_s
+                late = t_wake - deadline
+            self.missed_deadlines += skipped
+        self.skipped = skipped
+        self.index = k
+        self.deadline_s = deadline
+        self._t_wake = t_wake
+        i = self.cycles
+        if i < self.capacity:
+            self._lateness[i] = late
+        self._in_cycle = True
+        return late
+
+    def end_compute(self) -> None:
+        """Mark the end of this cycle's work: record compute time and slack; count an overrun."""
+        if not self._in_cycle:
+            raise CsprError("FixedRateScheduler.end_compute() called without a cycle in progress: "
+                            "call wait_next() first, and end_compute() once per cycle")
+        t_end = self.clock.now()
+        slack = self.deadline_s + self.period_s - t_end
+        if slack < 0.0:
+            self.missed_deadlines += 1
+        i = self.cycles
+        if i < self.capacity:
+            self._compute[i] = t_end - self._t_wake
+            self._slack[i] = slack
+        self.cycles = i + 1
+        self._in_cycle = False
+
+    @property
+    def recorded(self) -> int:
+        """Number of completed cycles held in the arrays."""
+        return min(self.cycles, self.capacity)
+
+    @property
+    def lateness_s(self) -> np.ndarray:
+        """Wake-up lateness of each recorded cycle, s (view)."""
+        return self._lateness[: self.recorded]
+
+    @property
+    def compute_s(self) -> np.ndarray:
+        """Wake-up to end_compute() of each recorded cycle, s (view)."""
+        return self._compute[: self.recorded]
+
+    @property
+    def slack_s(self) -> np.ndarray:
+        """Time from end_compute() to the next deadline, s; negative = overrun (view)."""
+        return self._slack[: self.recorded]
+
+    def summary(self) -> dict:
+        """Median, p99 and max of lateness, compute and slack in us (slack also min, p1)."""
+        out: dict = {
+            "period_us": self.period_s * 1e6,
+            "cycles": self.cycles,
+            "recorded": self.recorded,
+            "missed_deadlines": self.missed_deadlines,
+        }
+        for name, a in (("lateness", self.lateness_s), ("compute", self.compute_s), ("slack", self.slack_s)):
+            us = a * 1e6
+            empty = us.size == 0
+            out[f"{name}_median_us"] = math.nan if empty else float(np.median(us))
+            out[f"{name}_p99_us"] = math.nan if empty else float(np.percentile(us, 99))
+            out[f"{name}_max_us"] = math.nan if empty else float(us.max())
+        us = self.slack_s * 1e6
+        out["slack_p1_us"] = math.nan if us.size == 0 else float(np.percentile(us, 1))
+        out["slack_min_us"] = math.nan if us.size == 0 else float(us.min())
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# real-time settings
+# --------------------------------------------------------------------------------------------
+_PR_SET_TIMERSLACK = 29
+_PR_GET_TIMERSLACK = 30
+_MCL_CURRENT = 1
+_MCL_FUTURE = 2
+
+
+def _libc():
+    name = ctypes.util.find_library("c")
+    lib = ctypes.CDLL(name, use_errno=True)
+    lib.prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    lib.prctl.restype = ctypes.c_int
+    return lib
+
+
+def _errno_text(what: str) -> str:
+    e = ctypes.get_errno()
+    return f"{what} failed: [errno {e}] {os.strerror(e)}"
+
+
+class RealtimeSettings(dict):
+    """What :func:`configure_realtime` applied (dict) plus :meth:`restore`.
+
+    Keys: ``timer_slack_ns``, ``fifo_priority`` (applied value or None), ``lock_memory``,
+    ``freeze_gc`` (bool), ``failed`` ({option: reason}), ``thread_id`` (native id of the thread
+    the per-thread settings went to). Also a context manager: leaving it calls :meth:`restore`.
+    """
+
+    def __init__(self):
+        super().__init__(timer_slack_ns=None, fifo_priority=None, lock_memory=False, freeze_gc=False,
+                         failed={}, thread_id=threading.get_native_id())
+        self._undo: list = []
+
+    def restore(self) -> None:
+        """Undo what was applied, newest first. Idempotent; never raises (failures land in
+        ``self["failed"]`` under ``restore_<option>``)."""
+        while self._undo:
+            name, fn = self._undo.pop()
+            try:
+                fn()
+            except Exception as exc:  # noqa: BLE001 - restore must never raise
+                self["failed"][f"restore_{name}"] = f"{type(exc).__name__}: {exc}"
+
+    def __enter__(self) -> "RealtimeSettings":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.restore()
+
+
+def configure_realtime(timer_slack_ns: int | None = 1, fifo_priority: int | None = None,
+                       lock_memory: bool = False, freeze_gc: bool = True) -> RealtimeSettings:
+    """Best-effort real-time settings for the calling thread / process; never raises.
+
+    * ``timer_slack_ns``: ``prctl(PR_SET_TIMERSLACK)`` for the calling thread (None: leave;
+      0 means the thread's default).
+    * ``fifo_priority``: ``SCHED_FIFO`` at this priority (1..99) for the calling thread
+      (None: leave). Needs CAP_SYS_NICE or an RLIMIT_RTPRIO.
+    * ``lock_memory``: ``mlockall(MCL_CURRENT | MCL_FUTURE)`` for the process.
+    * ``freeze_gc``: ``gc.collect(); gc.freeze(); gc.disable()``. While disabled, garbage in
+      reference cycles is not collected until :meth:`RealtimeSettings.restore`.
+
+    Call it from the loop thread after start-up. Whatever is not permitted is skipped and its
+    reason stored in ``result["failed"]``. ``result.restore()`` (or ``with``) undoes it all.
+    """
+    res = RealtimeSettings()
+    failed = res["failed"]
+    tid = res["thread_id"]
+    libc = None
+    if timer_slack_ns is not None or lock_memory:
+        try:
+            libc = _libc()
+        except Exception as exc:  # noqa: BLE001 - no libc via ctypes: fall back
+            for opt in (("timer_slack_ns",) if timer_slack_ns is not None else ()) + (("lock_memory",) if lock_memory else ()):
+                failed[opt] = f"libc not loadable through ctypes ({type(exc).__name__}: {exc})"
+
+    if timer_slack_ns is not None and libc is not None:
+        try:
+            value = int(timer_slack_ns)
+            if value < 0:
+                raise ValueError(f"timer_slack_ns must be >= 0, got {timer_slack_ns!r}")
+            old = libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+            if old < 0:
+                raise OSError(_errno_text("prctl(PR_GET_TIMERSLACK)"))
+            if libc.prctl(_PR_SET_TIMERSLACK, value, 0, 0, 0) != 0:
+                raise OSError(_errno_text(f"prctl(PR_SET_TIMERSLACK, {value})"))
+            res["timer_slack_ns"] = libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+
+            def undo_slack(old=old):
+                if threading.get_native_id() != tid:
+                    raise CsprError(f"timer slack is per thread: restore() from thread {tid} to undo it")
+                if libc.prctl(_PR_SET_TIMERSLACK, old, 0, 0, 0) != 0:
+                    raise OSError(_errno_text(f"prctl(PR_SET_TIMERSLACK, {old})"))
+            res._undo.append(("timer_slack_ns", undo_slack))
+        except Exception as exc:  # noqa: BLE001
+            failed["timer_slack_ns"] = f"{type(exc).__name__}: {exc}"
+
+    if fifo_priority is not None:
+        try:
+            prio = int(fifo_priority)
+            old_policy = os.sched_getscheduler(tid)
+            old_param = os.sched_getparam(tid)
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
+            res["fifo_priority"] = os.sched_getparam(tid).sched_priority
+
+            def undo_fifo(old_policy=old_policy, old_param=old_param):
+                try:
+                    os.sched_setscheduler(tid, old_policy, old_param)
+                except ProcessLookupError:
+                    pass  # the thread has ended: nothing left to restore
+            res._undo.append(("fifo_priority", undo_fifo))
+        except Exception as exc:  # noqa: BLE001 - EPERM, EINVAL, or no sched_* on this OS
+            failed["fifo_priority"] = f"{type(exc).__name__}: {exc}"
+
+    if lock_memory and libc is not None:
+        try:
+            if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+                raise OSError(_errno_text("mlockall(MCL_CURRENT | MCL_FUTURE)"))
+            res["lock_memory"] = True
+
+            def undo_lock():
+                if libc.munlockall() != 0:
+                    raise OSError(_errno_text("munlockall()"))
+            res._undo.append(("lock_memory", undo_lock))
+        except Exception as exc:  # noqa: BLE001
+            failed["lock_memory"] = f"{type(exc).__name__}: {exc}"
+
+    if freeze_gc:
+        was_enabled = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        res["freeze_gc"] = True
+
+        def undo_gc(was_enabled=was_enabled):
+            gc.unfreeze()
+            if was_enabled:
+                gc.enable()
+        res._undo.append(("freeze_gc", undo_gc))
+    return res
+
+
+# --------------------------------------------------------------------------------------------
+# benchmark
+# --------------------------------------------------------------------------------------------
+def measure_loop(period_s: float, seconds: float, *, spin_s: float = DEFAULT_SPIN_S, **realtime_opts) -> dict:
+    """Run an empty fixed-rate loop on :class:`MonotonicClock` for ``seconds``; return its
+    :meth:`FixedRateScheduler.summary` plus ``spin_s`` and ``realtime`` (what was applied).
+
+    With no ``realtime_opts`` nothing is configured; with any, ``configure_realtime(**realtime_opts)``
+    (its defaults fill the rest) is applied around the loop and restored afterwards.
+    A benchmark, not a test.
+    """
+    n = max(1, int(round(seconds / period_s)))
+    sched = FixedRateScheduler(period_s, MonotonicClock(spin_s), capacity=n)
+    rt = configure_realtime(**realtime_opts) if realtime_opts else None
+    try:
+        sched.start(sched.clock.now() + period_s)
+        for _ in range(n):
+            sched.wait_next()
+            sched.end_compute()
+    finally:
+        if rt is not None:
+            rt.restore()
+    out = sched.summary()
+    out["spin_s"] = spin_s
+    out["realtime"] = None if rt is None else {k: v for k, v in rt.items()}
+    return out
+
+
+if __name__ == "__main__":
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(description="Wake-up lateness of an empty fixed-rate loop.")
+    ap.add_argument("--period-s", type=float, default=0.001)
+    ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--spin-s", type=float, default=DEFAULT_SPIN_S)
+    ap.add_argument("--realtime", action="store_true", help="apply configure_realtime() (timer slack 1 ns, gc freeze)")
+    ap.add_argument("--fifo-priority", type=int, default=None, help="also SCHED_FIFO at this priority (implies --realtime)")
+    ap.add_argument("--lock-memory", action="store_true", help="also mlockall (implies --realtime)")
+    a = ap.parse_args()
+    opts: dict = {}
+    if a.realtime or a.fifo_priority is not None or a.lock_memory:
+        opts = dict(fifo_priority=a.fifo_priority, lock_memory=a.lock_memory)
+    print(json.dumps(measure_loop(a.period_s, a.seconds, spin_s=a.spin_s, **opts), indent=2))

@@ -1,0 +1,366 @@
+"""The robot's coupled dynamics: a lumped load hung from three cables wound on motor drums.
+
+Generalised coordinates q = [p; theta] (p: load position, theta: drum angles), mass matrix
+M = diag{m, m, m, J_1, J_2, J_3} (facts.md: Eq. 4 as printed lists the inertias first; here the
+order matches q). Each taut cable is the holonomic constraint rho_i(p) = rho_i0 - r_i theta_i
+(Eq. 3).
+
+Two equivalent solvers of the same mechanics:
+
+* all cables taut, no brake (the normal case): the minimal-coordinate form of Eq. 5-6 with
+  q_dot = R p_dot, R = [I_3; -diag(1/r) V(p)^T], i.e.
+  (m I + V W V^T) p_ddot = m g - V diag(1/r) (C_m - f_v theta_dot - C_c) - V W (V_dot^T p_dot),
+  W = diag(J / r^2);
+* otherwise Eq. 4 itself, M q_ddot + J_c^T lambda = Q, with the active constraints only: the
+  cables that are taut and pull (lambda_i = T_i >= 0; a cable can only pull, a slack one leaves
+  the load free of it) and the locked motors (holding brake engaged: theta_dot_i = 0).
+
+The torques are held over a step (zero-order hold) and integrated with classical RK4 at
+``substeps`` fixed sub-steps. The reported cable tensions are those implied by Eq. 2,
+T_i = (C_m,i - J_i theta_ddot_i - f_v,i theta_dot_i - C_c,i) / r_i, at the end of the step.
+The plant knows nothing of any controller.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from cspr_hil.config import RigConfig
+from cspr_hil.kinematics import cable_lengths, static_tensions, unit_vectors
+
+
+class Plant:
+    """Emulated robot with its *true* parameters (``rig.plant`` overrides the nominal ones)."""
+
+    def __init__(self, rig: RigConfig, substeps: int | None = None):
+        self.rig = rig
+        self.anchors = rig.anchors.copy()
+        self.m = rig.plant_mass_kg()
+        self.J = rig.plant_inertia().copy()
+        self.fv = rig.plant_friction().copy()
+        self.fc = np.asarray(rig.plant.coulomb_friction_Nm, dtype=float)
+        self.r = np.asarray(rig.motors.drum_radius_m, dtype=float)
+        self.g = rig.gravity
+        self.substeps = int(substeps or rig.plant.substeps)
+        self.slack_allowed = bool(rig.plant.slack_cables)
+        self.rho0 = cable_lengths(self.anchors, np.asarray(rig.geometry.home_m))  # theta = 0 at home
+        self._W = self.J / self.r ** 2
+        self._minv_q = np.concatenate([np.full(3, 1.0 / self.m), 1.0 / self.J])
+        self.brakes = np.zeros(3, dtype=bool)
+        self.x = np.zeros(12)  # [p, v, theta, omega]
+        self.tension_N = np.zeros(3)
+        self.torque_Nm = np.zeros(3)
+        self.time_s = 0.0
+        self.slack = np.zeros(3, dtype=bool)
+        self._anch = [tuple(float(c) for c in a) for a in self.anchors]
+        self._mg = tuple(float(c) for c in self.m * self.g)
+        self._Wl = self._W.tolist(); self._rl = self.r.tolist(); self._Jl = self.J.tolist()
+        self._fvl = self.fv.tolist(); self._fcl = self.fc.tolist()
+        self._rho0l = self.rho0.tolist()
+        self._on_manifold = True
+        self._any_brake = False
+
+    # ----- state access -------------------------------------------------------------------
+    @property
+    def position_m(self) -> np.ndarray:
+        return self.x[0:3]
+
+    @property
+    def velocity_m_s(self) -> np.ndarray:
+        return self.x[3:6]
+
+    @property
+    def motor_angle_rad(self) -> np.ndarray:
+        return self.x[6:9]
+
+    @property
+    def motor_speed_rad_s(self) -> np.ndarray:
+        return self.x[9:12]
+
+    def energy_J(self) -> float:
+        """Kinetic + gravitational potential energy (for conservation checks)."""
+        v, w = self.x[3:6], self.x[9:12]
+        return 0.5 * self.m * float(v @ v) + 0.5 * float(self.J @ (w * w)) - self.m * float(self.g @ self.x[0:3])
+
+    # ----- set-up ----------------------------------------------------------------------------
+    def reset(self, position_m, velocity_m_s=None) -> None:
+        """Place the load (taut cables, Eq. 3 gives theta) and set the static torques as the
+        initial tension report."""
+        p = np.asarray(position_m, dtype=float)
+        v = np.zeros(3) if velocity_m_s is None else np.asarray(velocity_m_s, dtype=float)
+        rho, V = unit_vectors(self.anchors, p)
+        self.x[0:3] = p
+        self.x[3:6] = v
+        self.x[6:9] = (self.rho0 - rho) / self.r
+        self.x[9:12] = -(V.T @ v) / self.r
+        self.tension_N[:] = static_tensions(V, self.m, self.g)
+        self.torque_Nm[:] = self.r * self.tension_N
+        self.slack[:] = False
+        self.time_s = 0.0
+        self._on_manifold = True
+
+    def static_torque_Nm(self, position_m=None) -> np.ndarray:
+        """Drum torques that hold the load still at its (or the given) pose."""
+        p = self.x[0:3] if position_m is None else np.asarray(position_m, dtype=float)
+        _, V = unit_vectors(self.anchors, p)
+        return self.r * static_tensions(V, self.m, self.g)
+
+    def set_brakes(self, engaged) -> None:
+        """Engage (True) or release the holding brake of each motor; engaging locks it."""
+        engaged = np.asarray(engaged, dtype=bool)
+        newly = engaged & ~self.brakes
+        self.brakes[:] = engaged
+        self._any_brake = bool(engaged.any())
+        if not self._any_brake:
+            _, _, phi = self._gap(self.x)
+            self._on_manifold = bool(np.all(phi > -1e-7))
+        if np.any(newly):
+            self.x[9:12][newly] = 0.0
+            self._project_velocity()
+        if self._any_brake:
+            self._on_manifold = False
+
+    # ----- dynamics --------------------------------------------------------------------------
+    def _gap(self, x) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rho, V, phi): phi_i = rho_i - (rho_i0 - r_i theta_i) >= 0 when cable i is taut."""
+        d = x[0:3] - self.anchors
+        rho = np.sqrt((d * d).sum(axis=1))
+        V = (d / rho[:, None]).T
+        return rho, V, rho - (self.rho0 - self.r * x[6:9])
+
+    def _friction(self, w):
+        return self.fv * w + self.fc * np.sign(w)
+
+    def _accel_eq6(self, x, torque):
+        """Minimal coordinates (Eq. 6); returns (p_ddot, theta_ddot, tensions)."""
+        p, v = x[0:3], x[3:6]
+        d = p - self.anchors
+        rho = np.sqrt((d * d).sum(axis=1))
+        V = (d / rho[:, None]).T
+        vt = V.T @ v                                   # rho_dot
+        vdot_t_v = ((v @ v) - vt * vt) / rho           # (V_dot^T p_dot)_i = u_dot_i . v
+        w = -vt / self.r                               # theta_dot on the constraint
+        rhs_m = torque - self._friction(w)              # motor-side generalised force
+        A = self.m * np.eye(3) + (V * self._W) @ V.T
+        b = self.m * self.g - V @ (rhs_m / self.r) - V @ (self._W * vdot_t_v)
+        a = np.linalg.solve(A, b)
+        theta_dd = -(V.T @ a + vdot_t_v) / self.r
+        tension = (rhs_m - self.J * theta_dd) / self.r
+        return a, theta_dd, tension
+
+    def _eq6_scalar(self, s, tq):
+        """Eq. 6 in plain floats (3x3 algebra is faster without numpy's per-call overhead).
+
+        s = (px, py, pz, vx, vy, vz); returns (ax, ay, az, thdd1..3, T1..3)."""
+        px, py, pz, vx, vy, vz = s
+        m = self.m
+        vv = vx * vx + vy * vy + vz * vz
+        U = []
+        rd = []
+        cv = []
+        for i in range(3):
+            ax_, ay_, az_ = self._anch[i]
+            dx, dy, dz = px - ax_, py - ay_, pz - az_
+            rho = (dx * dx + dy * dy + dz * dz) ** 0.5
+            ux, uy, uz = dx / rho, dy / rho, dz / rho
+            vt = ux * vx + uy * vy + uz * vz
+            U.append((ux, uy, uz))
+            rd.append(vt)
+            cv.append((vv - vt * vt) / rho)
+        # A = m I + sum_i W_i u_i u_i^T ; b = m g - sum_i u_i (rhs_i / r_i + W_i cv_i)
+        a11 = a22 = a33 = m
+        a12 = a13 = a23 = 0.0
+        bx, by, bz = self._mg
+        coef = []
+        for i in range(3):
+            ux, uy, uz = U[i]
+            Wi, ri = self._Wl[i], self._rl[i]
+            w = -rd[i] / ri
+            fr = self._fvl[i] * w + (self._fcl[i] * ((w > 0) - (w < 0)) if self._fcl[i] else 0.0)
+            rhs = tq[i] - fr
+            coef.append(rhs)
+            c = rhs / ri + Wi * cv[i]
+            bx -= ux * c; by -= uy * c; bz -= uz * c
+            a11 += Wi * ux * ux; a22 += Wi * uy * uy; a33 += Wi * uz * uz
+            a12 += Wi * ux * uy; a13 += Wi * ux * uz; a23 += Wi * uy * uz
+        # symmetric 3x3 solve by the adjugate
+        c11 = a22 * a33 - a23 * a23
+        c12 = a13 * a23 - a12 * a33
+        c13 = a12 * a23 - a13 * a22
+        c22 = a11 * a33 - a13 * a13
+        c23 = a12 * a13 - a11 * a23
+        c33 = a11 * a22 - a12 * a12
+        inv = 1.0 / (a11 * c11 + a12 * c12 + a13 * c13)
+        ax = (c11 * bx + c12 * by + c13 * bz) * inv
+        ay = (c12 * bx + c22 * by + c23 * bz) * inv
+        az = (c13 * bx + c23 * by + c33 * bz) * inv
+        out = [ax, ay, az]
+        ten = []
+        for i in range(3):
+            ux, uy, uz = U[i]
+            thdd = -(ux * ax + uy * ay + uz * az + cv[i]) / self._rl[i]
+            out.append(thdd)
+            ten.append((coef[i] - self._Jl[i] * thdd) / self._rl[i])
+        return out, ten
+
+    def _rk4_eq6(self, s0, k1, tq, h):
+        """One RK4 sub-step on (p, v) in minimal coordinates (k1 given); theta follows (Eq. 3)."""
+        f = self._eq6_scalar
+        hh = 0.5 * h
+        s1 = [s0[0] + hh * s0[3], s0[1] + hh * s0[4], s0[2] + hh * s0[5],
+              s0[3] + hh * k1[0], s0[4] + hh * k1[1], s0[5] + hh * k1[2]]
+        k2, _ = f(s1, tq)
+        s2 = [s0[0] + hh * s1[3], s0[1] + hh * s1[4], s0[2] + hh * s1[5],
+              s0[3] + hh * k2[0], s0[4] + hh * k2[1], s0[5] + hh * k2[2]]
+        k3, _ = f(s2, tq)
+        s3 = [s0[0] + h * s2[3], s0[1] + h * s2[4], s0[2] + h * s2[5],
+              s0[3] + h * k3[0], s0[4] + h * k3[1], s0[5] + h * k3[2]]
+        k4, _ = f(s3, tq)
+        h6 = h / 6.0
+        new = [s0[j] + h6 * (s0[3 + j] + 2.0 * s1[3 + j] + 2.0 * s2[3 + j] + s3[3 + j]) for j in range(3)]
+        new += [s0[3 + j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]) for j in range(3)]
+        # motors on the constraint manifold: theta = (rho0 - rho)/r, theta_dot = -(u . v)/r
+        px, py, pz, vx, vy, vz = new
+        th, om = [], []
+        for i in range(3):
+            ax_, ay_, az_ = self._anch[i]
+            dx, dy, dz = px - ax_, py - ay_, pz - az_
+            rho = (dx * dx + dy * dy + dz * dz) ** 0.5
+            th.append((self._rho0l[i] - rho) / self._rl[i])
+            om.append(-(dx * vx + dy * vy + dz * vz) / (rho * self._rl[i]))
+        self.x[:] = new + th + om
+        return new
+
+    def _accel_eq4(self, x, torque, taut):
+        """Eq. 4 with the active constraints (taut cables, locked motors)."""
+        p, v, w = x[0:3], x[3:6], x[9:12]
+        rho, V, phi = self._gap(x)
+        Q = np.concatenate([self.m * self.g, torque - self._friction(w)])
+        free = ~self.brakes
+        active = taut.copy()
+        for _ in range(4):
+            rows, rhs, kinds = [], [], []
+            for i in np.flatnonzero(active):
+                row = np.zeros(6); row[0:3] = V[:, i]; row[3 + i] = self.r[i]
+                vt = V[:, i] @ v
+                phidot = vt + self.r[i] * w[i]
+                rows.append(row); kinds.append(("cable", i))
+                # J_dot q_dot = u_dot . v, Baumgarte terms keep the constraint from drifting
+                rhs.append(-((v @ v) - vt * vt) / rho[i] - 2 * 50.0 * phidot - 50.0 ** 2 * phi[i])
+            for i in np.flatnonzero(~free):
+                row = np.zeros(6); row[3 + i] = 1.0
+                rows.append(row); rhs.append(-50.0 * w[i]); kinds.append(("brake", i))
+            if not rows:
+                qdd = Q * self._minv_q
+                lam = np.zeros(0)
+                break
+            Jc = np.array(rows)
+            Minv = self._minv_q
+            S = (Jc * Minv) @ Jc.T
+            lam = np.linalg.solve(S, Jc @ (Q * Minv) - np.array(rhs))
+            qdd = (Q - Jc.T @ lam) * Minv
+            neg = [kinds[k][1] for k in range(len(kinds)) if kinds[k][0] == "cable" and lam[k] < 0]
+            if not neg or not self.slack_allowed:
+                break
+            active[neg] = False  # a cable cannot push: it goes slack
+        tension = np.zeros(3)
+        for k, (kind, i) in enumerate(kinds):
+            if kind == "cable":
+                tension[i] = lam[k]
+        return qdd[0:3], qdd[3:6], tension
+
+    def _deriv(self, x, torque, out):
+        if self._simple:
+            a, thdd, _ = self._accel_eq6(x, torque)
+        else:
+            a, thdd, _ = self._accel_eq4(x, torque, self._taut)
+        out[0:3] = x[3:6]
+        out[3:6] = a
+        out[6:9] = x[9:12]
+        out[9:12] = thdd
+        return out
+
+    def _project_velocity(self):
+        """Inelastic impact / brake engagement: remove constraint-violating velocity."""
+        _, V, phi = self._gap(self.x)
+        taut = phi > -1e-9
+        rows = []
+        for i in np.flatnonzero(taut):
+            row = np.zeros(6); row[0:3] = V[:, i]; row[3 + i] = self.r[i]; rows.append(row)
+        for i in np.flatnonzero(self.brakes):
+            row = np.zeros(6); row[3 + i] = 1.0; rows.append(row)
+        if not rows:
+            return
+        Jc = np.array(rows)
+        qd = np.concatenate([self.x[3:6], self.x[9:12]])
+        Minv = self._minv_q
+        S = (Jc * Minv) @ Jc.T
+        corr = Minv * (Jc.T @ np.linalg.lstsq(S, Jc @ qd, rcond=None)[0])
+        qd -= corr
+        self.x[3:6], self.x[9:12] = qd[0:3], qd[3:6]
+
+    def step(self, torque_Nm, dt_s: float) -> None:
+        """Advance by dt with the drum torques held (ZOH), RK4 at ``substeps`` sub-steps."""
+        torque = np.asarray(torque_Nm, dtype=float)
+        self.torque_Nm[:] = torque
+        h = dt_s / self.substeps
+        tq = (float(torque[0]), float(torque[1]), float(torque[2]))
+        for _ in range(self.substeps):
+            self.time_s += h
+            simple = self._on_manifold and not self._any_brake
+            if simple:
+                s0 = self.x[0:6].tolist()
+                k1, ten = self._eq6_scalar(s0, tq)
+                if self.slack_allowed and min(ten) < 0.0:
+                    simple = False
+            if simple:
+                self._rk4_eq6(s0, k1, tq, h)
+            else:
+                _, _, phi = self._gap(self.x)
+                self._taut = phi > -1e-7
+                self._simple = False
+                self._rk4_general(torque, h)
+                _, _, phi = self._gap(self.x)
+                if bool(np.all(phi > -1e-7)) and not self._any_brake:
+                    _, _, ten = self._accel_eq6(self.x, torque)
+                    if min(ten) >= 0.0:
+                        self._constrain_motors()
+                        self._on_manifold = True
+                        continue
+                self._on_manifold = False
+        self._update_tension(tq)
+
+    def _constrain_motors(self):
+        """Taut cables: theta and theta_dot follow from p, p_dot (Eq. 3, Eq. 5)."""
+        x = self.x
+        d = x[0:3] - self.anchors
+        rho = np.sqrt((d * d).sum(axis=1))
+        x[6:9] = (self.rho0 - rho) / self.r
+        x[9:12] = -((d / rho[:, None]) @ x[3:6]) / self.r
+
+    def _rk4_general(self, torque, h):
+        x = self.x
+        k1, k2, k3, k4 = (np.empty(12) for _ in range(4))
+        self._deriv(x, torque, k1)
+        self._deriv(x + 0.5 * h * k1, torque, k2)
+        self._deriv(x + 0.5 * h * k2, torque, k3)
+        self._deriv(x + h * k3, torque, k4)
+        x += (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        _, _, phi_new = self._gap(x)
+        if np.any((phi_new > 0) & ~self._taut):
+            self._project_velocity()  # a slack cable snapped taut: inelastic impact
+        if self.brakes.any():
+            x[9:12][self.brakes] = 0.0
+
+    def _update_tension(self, tq):
+        """Tensions implied by Eq. 2 at the end of the step."""
+        _, _, phi = self._gap(self.x)
+        taut = phi > -1e-7
+        if taut.all() and not self.brakes.any():
+            _, ten = self._eq6_scalar(self.x[0:6].tolist(), tq)
+            if not (self.slack_allowed and min(ten) < 0.0):
+                self.tension_N[:] = ten
+                self.slack[:] = False
+                return
+        _, _, ten = self._accel_eq4(self.x, np.asarray(tq), taut)
+        self.tension_N[:] = ten
+        self.slack[:] = ten <= 0.0
