@@ -42,6 +42,9 @@ OD_GEAR_RATIO = 0x6091               # sub1 motor revs, sub2 shaft revs
 OD_SI_UNIT_VELOCITY = 0x60A9         # UINT32
 OD_INTERPOLATION_TIME_PERIOD = 0x60C2  # sub1 value UINT8, sub2 index INT8 (power of ten, s)
 OD_SUPPORTED_DRIVE_MODES = 0x6502    # UINT32
+OD_DIGITAL_OUTPUTS = 0x60FE          # sub1 physical outputs UINT32
+DO_SET_BRAKE = 0x1                   # 60FEh:01 bit 0: 1 = engage the holding brake
+DEVICE_TYPE_CIA402_SERVO = 0x00020192  # 1000h: profile 402, servo drive
 
 MODE_CST = 10
 MODE_CSV = 9
@@ -64,6 +67,13 @@ COB_RPDO = (0x200, 0x300, 0x400, 0x500)  # + node id
 COB_SDO_TX = 0x580    # server -> client, + node id
 COB_SDO_RX = 0x600    # client -> server, + node id
 COB_HEARTBEAT = 0x700  # + node id
+COB_ID_INVALID = 1 << 31   # PDO COB-ID bit 31: PDO disabled
+COB_ID_NO_RTR = 1 << 30    # PDO COB-ID bit 30: no remote request allowed
+
+
+def pdo_map_entry(index: int, subindex: int, bits: int) -> int:
+    """PDO mapping entry (1600h+n / 1A00h+n sub 1..8): index << 16 | sub << 8 | bit length."""
+    return (index << 16) | (subindex << 8) | bits
 
 NMT_START = 0x01
 NMT_STOP = 0x02
