@@ -135,7 +135,7 @@ class PlantParams:
     inertia_kgm2: Vec3 | None = None
     viscous_friction_Nms_per_rad: Vec3 | None = None
     coulomb_friction_Nm: Vec3 = (0.0, 0.0, 0.0)
-    substeps: int = 2
+    substeps: int = 1
     slack_cables: bool = True
 
     def __post_init__(self):

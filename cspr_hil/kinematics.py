@@ -6,6 +6,8 @@ positive motor rotation winds cable in). Everything is pure: arrays in, arrays o
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .errors import KinematicsError
@@ -27,6 +29,26 @@ def unit_vectors(anchors: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.nda
     return rho, (d / rho[:, None]).T
 
 
+def unit_vectors_into(anchors: tuple, p: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """V(p) written into ``V`` (3x3, column i = u_i): the hot-path form. ``anchors`` is a
+    tuple of three (x, y, z) float tuples (3x3 algebra in floats beats numpy's call overhead)."""
+    px, py, pz = p.tolist()
+    cols = []
+    for ax, ay, az in anchors:
+        dx, dy, dz = px - ax, py - ay, pz - az
+        n = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if n < 1e-9:
+            raise KinematicsError(f"load at {p} coincides with an anchor: cable direction undefined")
+        cols.append((dx / n, dy / n, dz / n))
+    (a, b, c), (d, e, f), (g, h, i) = cols
+    V[:] = ((a, d, g), (b, e, h), (c, f, i))
+    return V
+
+
+def anchor_tuple(anchors: np.ndarray) -> tuple:
+    return tuple(tuple(float(x) for x in a) for a in np.asarray(anchors))
+
+
 def static_tensions(V: np.ndarray, mass_kg: float, gravity: np.ndarray) -> np.ndarray:
     """Tensions holding the load still: V(p) T = m g (facts.md sign convention)."""
     return np.linalg.solve(V, mass_kg * gravity)
@@ -42,7 +64,7 @@ class CableKinematics:
 
     def __init__(self, anchors: np.ndarray, drum_radius_m: np.ndarray, rho0_m: np.ndarray,
                  down: np.ndarray = np.array([0.0, 0.0, -1.0]), min_height_m: float = 1e-3,
-                 max_condition: float = 1e4):
+                 min_det: float = 1e-3):
         a = np.asarray(anchors, dtype=float)
         self.anchors = a
         self.r = np.asarray(drum_radius_m, dtype=float)
@@ -62,7 +84,9 @@ class CableKinematics:
             ez = -ez  # the branch below the anchor plane
         self._frame = np.stack([ex, ey, ez])  # rows
         self._min_h2 = min_height_m ** 2
-        self._max_cond = max_condition
+        self._min_det = min_det
+        self._anch = anchor_tuple(a)
+        self._rl = self.r.tolist()
 
     @classmethod
     def from_home(cls, anchors, drum_radius_m, home_m, **kw) -> "CableKinematics":
@@ -97,12 +121,26 @@ class CableKinematics:
         return self.position_from_lengths(self.lengths_from_angles(theta))
 
     def velocity_from_speeds(self, p: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
-        """Velocity FK: rho_dot = V(p)^T p_dot and rho_dot = -r theta_dot, so p_dot = V^-T rho_dot."""
-        _, V = unit_vectors(self.anchors, p)
-        c = np.linalg.cond(V)
-        if c > self._max_cond:
-            raise KinematicsError(f"cable directions nearly coplanar at {np.round(p, 4)} (cond {c:.3g}): velocity FK singular")
-        return np.linalg.solve(V.T, -self.r * np.asarray(theta_dot, dtype=float))
+        """Velocity FK: rho_dot = V(p)^T p_dot and rho_dot = -r theta_dot, so p_dot = V^-T rho_dot
+        (3x3 solve by the adjugate in floats; singular when the cables are nearly coplanar)."""
+        px, py, pz = p.tolist()
+        u = []
+        for ax, ay, az in self._anch:
+            dx, dy, dz = px - ax, py - ay, pz - az
+            n = math.sqrt(dx * dx + dy * dy + dz * dz)
+            u.append((dx / n, dy / n, dz / n))
+        (a, b, c), (d, e, f), (g, h, i) = u          # rows of V^T
+        c11, c12, c13 = e * i - f * h, f * g - d * i, d * h - e * g
+        det = a * c11 + b * c12 + c * c13             # columns are unit vectors: |det| <= 1
+        if abs(det) < self._min_det:
+            raise KinematicsError(f"cable directions nearly coplanar at {np.round(p, 4)} (|det V| = {abs(det):.3g}): velocity FK singular")
+        r1, r2, r3 = (-self._rl[0] * float(theta_dot[0]), -self._rl[1] * float(theta_dot[1]), -self._rl[2] * float(theta_dot[2]))
+        c21, c22, c23 = c * h - b * i, a * i - c * g, b * g - a * h
+        c31, c32, c33 = b * f - c * e, c * d - a * f, a * e - b * d
+        inv = 1.0 / det
+        return np.array(((c11 * r1 + c21 * r2 + c31 * r3) * inv,
+                         (c12 * r1 + c22 * r2 + c32 * r3) * inv,
+                         (c13 * r1 + c23 * r2 + c33 * r3) * inv))
 
     def motor_speeds(self, p: np.ndarray, p_dot: np.ndarray) -> np.ndarray:
         """theta_dot = -(V^T p_dot) / r."""

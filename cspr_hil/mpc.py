@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import ControllerConfig, RigConfig
-from .kinematics import unit_vectors
+from .kinematics import anchor_tuple, unit_vectors_into
 from .qp import QpStatus, make_solver
 
 
@@ -92,6 +92,7 @@ class _TensionMpc:
         self.Np, self.Nc = cfg.prediction_horizon, cfg.control_horizon
         self.Ts = cfg.period_s
         self.anchors = rig.anchors.copy()
+        self._anch = anchor_tuple(self.anchors)
         self.m = rig.load.mass_kg
         self.g = rig.gravity
         self.J = np.asarray(rig.motors.inertia_kgm2, dtype=float)
@@ -114,16 +115,21 @@ class _TensionMpc:
             self.Gsum = self.h_l = self.h_u = None
         self.solver = make_solver(cfg.solver, n, self.Gsum)
         self.tension_N = np.zeros(3)      # last command (total)
+        self.V = np.zeros((3, 3))
+        self._Gp = np.zeros((3, 3))
+        self._inv_m = 1.0 / self.m
         self._kref = None
         self._tff = None
 
     # ----- pose-dependent part -------------------------------------------------------------
     def input_gain(self, p: np.ndarray) -> np.ndarray:
-        """G(p): load acceleration per newton of tension, B_c(p) = [-G(p); 0] (Eq. 8)."""
-        _, V = unit_vectors(self.anchors, p)
+        """G(p): load acceleration per newton of tension, B_c(p) = [-G(p); 0] (Eq. 8).
+        Also leaves V(p) in ``self.V`` (shared with velocity FK by the caller)."""
+        V = unit_vectors_into(self._anch, p, self.V)
         if self.cfg.motor_inertia_in_model:
             return np.linalg.solve(self.m * np.eye(3) + (V * self.W) @ V.T, V)
-        return V / self.m
+        np.multiply(V, self._inv_m, out=self._Gp)
+        return self._Gp
 
     def _fill_H(self, Gp: np.ndarray) -> None:
         """H = blockdiag(G)^T G0 blockdiag(G) + R (Eq. 18), written into the F-ordered buffer."""
@@ -225,14 +231,16 @@ class MpcEi(_TensionMpc):
         # c = -blockdiag(G)^T (K Y_des - K F chi)   (gradient of Eq. 18)
         g = self._kref[kk] - self.KF @ chi
         if self.Nc == 1:
-            self.c[:] = -(Gp.T @ g)
+            np.matmul(g, Gp, out=self.c)
+            np.negative(self.c, out=self.c)
         else:
             self.c[:] = -(self.Gb.T @ g)
         # Eq. 20 on the total tension T = T_ff + T_fb(k-1) + sum(Delta T)
         base = self.t_fb
         if self.Nc == 1:
-            self.x_l[:] = self.t_min - self._tff[kk] - base
-            self.x_u[:] = self.t_max - self._tff[kk] - base
+            np.add(self._tff[kk], base, out=self.x_u)
+            np.subtract(self.t_min, self.x_u, out=self.x_l)
+            np.subtract(self.t_max, self.x_u, out=self.x_u)
         else:
             tff = self._tff[kk:kk + self.Nc].ravel()
             self.h_l[:] = self.t_min - tff - np.tile(base, self.Nc)

@@ -7,6 +7,7 @@ back as values with a status (never a silent zero).
 from __future__ import annotations
 
 import enum
+import math
 from abc import ABC, abstractmethod
 
 import numpy as np
@@ -52,6 +53,7 @@ class PiqpQp(QpSolver):
         import piqp  # noqa: PLC0415
 
         self._piqp = piqp
+        self._solved = piqp.PIQP_SOLVED
         self._s = piqp.DenseSolver()
         self._s.settings.verbose = False
         self._s.settings.eps_abs = eps_abs
@@ -77,16 +79,17 @@ class PiqpQp(QpSolver):
                 s.update(P=P, c=c, x_l=x_l, x_u=x_u)
             else:
                 s.update(P=P, c=c, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u)
-        status = int(s.solve())
+        status = s.solve()
         res = s.result
-        self.iterations = int(res.info.iter)
-        if status != self._piqp.PIQP_SOLVED:
+        self.iterations = res.info.iter
+        if status != self._solved:
             try:
-                return QpStatus(status)
+                return QpStatus(int(status))
             except ValueError:
                 return QpStatus.UNSOLVED
-        self.x[:] = res.x
-        if not np.all(np.isfinite(self.x)):
+        x = self.x
+        x[:] = res.x
+        if not math.isfinite(float(x @ x)):
             return QpStatus.NON_FINITE
         return QpStatus.SOLVED
 

@@ -353,14 +353,14 @@ class Plant:
 
     def _update_tension(self, tq):
         """Tensions implied by Eq. 2 at the end of the step."""
-        _, _, phi = self._gap(self.x)
-        taut = phi > -1e-7
-        if taut.all() and not self.brakes.any():
+        if self._on_manifold and not self._any_brake:
             _, ten = self._eq6_scalar(self.x[0:6].tolist(), tq)
             if not (self.slack_allowed and min(ten) < 0.0):
                 self.tension_N[:] = ten
                 self.slack[:] = False
                 return
+        _, _, phi = self._gap(self.x)
+        taut = phi > -1e-7
         _, _, ten = self._accel_eq4(self.x, np.asarray(tq), taut)
         self.tension_N[:] = ten
         self.slack[:] = ten <= 0.0
