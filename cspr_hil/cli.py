@@ -1,0 +1,163 @@
+"""Command line: ``cspr-hil {sim,run,emulate,bench,view,replay,report}``."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError, CsprError
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="DIR", default=None, help="configuration directory (default: the shipped configs/)")
+    p.add_argument("--json", action="store_true", help="print one JSON object as the last line (no progress bar)")
+
+
+def _controller_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--controller", default="mpc-ei", help="controller profile in configs/controllers/ (mpc-ei, classical, mpc-ei-plus, ...)")
+    p.add_argument("--solver", choices=("piqp", "hildreth"), default=None, help="QP solver (default: the profile's)")
+
+
+def _progress(enabled: bool, total_label: str):
+    if not enabled:
+        return None
+    from tqdm import tqdm  # noqa: PLC0415
+
+    bar = {"bar": None}
+
+    def cb(k, n):
+        if bar["bar"] is None:
+            bar["bar"] = tqdm(total=n, desc=total_label, unit="cycle", leave=False, file=sys.stderr)
+        bar["bar"].n = k
+        bar["bar"].refresh()
+        if k + 100 >= n:
+            bar["bar"].close()
+
+    return cb
+
+
+def _print_table(title: str, m: dict) -> None:
+    print(title)
+    width = max(len(k) for k in m)
+    for k, v in m.items():
+        if isinstance(v, float):
+            v = f"{v:.6g}"
+        print(f"  {k:<{width}}  {v}")
+
+
+def _load(args):
+    from .config import load_config  # noqa: PLC0415
+
+    return load_config(args.config)
+
+
+def _selected_controller(cfg, args):
+    cc = cfg.controller(args.controller)
+    if getattr(args, "solver", None):
+        cc = dataclasses.replace(cc, solver=args.solver)
+    rate = getattr(args, "rate", None)
+    if rate:
+        cc = cc.with_period(1.0 / rate)
+    return cc
+
+
+# ------------------------------------------------------------------------------------------
+def cmd_sim(args) -> int:
+    from .figures import write_figures  # noqa: PLC0415
+    from .metrics import contour_errors  # noqa: PLC0415
+    from .offline import run_offline  # noqa: PLC0415
+
+    cfg = _load(args)
+    sc = cfg.scenario(args.scenario)
+    cc = _selected_controller(cfg, args)
+    name = sc.name or args.scenario
+    tele = None
+    res = None
+    try:
+        from . import telemetry as tel  # noqa: PLC0415
+        from .offline import Trajectory, rig_kinematics  # noqa: PLC0415
+        from .references import build_reference  # noqa: PLC0415
+        from .runlog import RunLog  # noqa: PLC0415
+    except ImportError:
+        tel = None
+    progress = _progress(sys.stderr.isatty() and not args.json, f"sim {name}")
+    res = run_offline(cfg, sc, cc, actuation_delay=args.delay, progress=progress,
+                      telemetry=None)
+    m = res.metrics
+    out = Path(args.out) / f"sim-{name}-{args.controller}"
+    out.mkdir(parents=True, exist_ok=True)
+    res.log.save_npz(out / "timeseries.npz")
+    res.log.save_csv(out / "timeseries.csv")
+    contour = contour_errors(res.trajectory.reference.path, res.log.view("position_m"))
+    figs = write_figures(out, name, res.log, res.trajectory.reference.path, cfg.rig.cables.tension_min_N, cfg.rig.cables.tension_max_N, contour)
+    summary = {"scenario": name, "controller": args.controller, "solver": cc.solver, "rate_hz": 1.0 / cc.period_s, **m,
+               "out_dir": str(out), "figures": [str(f) for f in figs]}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        _print_table(f"cspr-hil sim: {name} with {args.controller} ({cc.solver}), {m['steps']} steps", {k: v for k, v in summary.items() if k != "figures"})
+        print(f"  figures: {', '.join(str(f) for f in figs)}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import bench_mpc, compare_solvers  # noqa: PLC0415
+
+    cfg = _load(args)
+    out = bench_mpc(cfg, args.scenario, args.controller)
+    for sc in ("line", "circle"):
+        cmp = compare_solvers(cfg, sc, args.controller)
+        out[f"piqp_hildreth_max_tension_diff_N_{sc}"] = cmp["max_tension_diff_N"]
+        out[f"hildreth_rms_relative_diff_{sc}"] = cmp["rms_relative_diff"]
+    if args.json:
+        print(json.dumps(out))
+    else:
+        _print_table("cspr-hil bench (one run; medians/p99 on this machine)", out)
+    return 0
+
+
+# ------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="cspr-hil", description="HIL drive gateway over CAN for a 3-cable suspended robot (MPC-EI on PIQP)")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("sim", help="offline closed loop (no CAN): controller + Eq. 22 + plant")
+    p.add_argument("--scenario", required=True, help="scenario name (step, line, circle) or a .toml/.csv file")
+    _controller_args(p)
+    p.add_argument("--rate", type=float, default=None, help="control rate in Hz (default: 1 / the profile's period_s)")
+    p.add_argument("--delay", action="store_true", help="apply each torque one cycle late, as a synchronous RPDO does")
+    p.add_argument("--out", default="out", help="output directory (time series, figures, summary)")
+    _common(p)
+    p.set_defaults(fn=cmd_sim)
+
+    p = sub.add_parser("bench", help="benchmarks: MPC step (fast vs naive vs Hildreth), real-time factor")
+    p.add_argument("--scenario", default="circle")
+    p.add_argument("--controller", default="mpc-ei")
+    _common(p)
+    p.set_defaults(fn=cmd_bench)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        return int(args.fn(args) or 0)
+    except ConfigError as e:
+        print(f"cspr-hil: configuration error: {e}", file=sys.stderr)
+        return 2
+    except CsprError as e:
+        print(f"cspr-hil: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("cspr-hil: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
