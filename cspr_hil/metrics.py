@@ -16,6 +16,23 @@ def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
 
 
+def overshoot(position_m: np.ndarray, reference_m: np.ndarray) -> float:
+    """How far the load passes the end of the motion: the largest signed excursion beyond the
+    final reference point along the last direction of motion, once the reference is at rest."""
+    moving = np.flatnonzero(np.linalg.norm(np.diff(reference_m, axis=0), axis=1) > 1e-12)
+    if moving.size == 0:
+        return 0.0
+    last = moving[-1] + 1
+    end = reference_m[-1]
+    start = max(0, last - 5)
+    d = reference_m[last] - reference_m[start]
+    if np.linalg.norm(d) == 0:
+        return 0.0
+    d = d / np.linalg.norm(d)
+    after = position_m[last:]
+    return float(max(0.0, ((after - end) @ d).max())) if len(after) else 0.0
+
+
 def summarize(path: Path, position_m: np.ndarray, reference_m: np.ndarray, tension_cmd_N: np.ndarray,
               tension_actual_N: np.ndarray, t_min_N: float, t_max_N: float) -> dict:
     """The figures every run reports (all SI)."""
@@ -30,6 +47,7 @@ def summarize(path: Path, position_m: np.ndarray, reference_m: np.ndarray, tensi
         "rms_tracking_error_m": rms(tracking),
         "max_tracking_error_m": float(tracking.max()),
         "final_error_m": float(tracking[-1]),
+        "overshoot_m": overshoot(position_m, reference_m),
         "tension_min_N": float(tension_cmd_N.min()),
         "tension_max_N": float(tension_cmd_N.max()),
         "tension_bounds_held": held,
