@@ -121,6 +121,29 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_report(args) -> int:
+    from .offline import run_offline  # noqa: PLC0415
+    from .report import DEFAULT_PROFILES, run_report  # noqa: PLC0415
+
+    cfg = _load(args)
+    profiles = args.profiles.split(",") if args.profiles else DEFAULT_PROFILES
+    scenarios = args.scenarios.split(",")
+    engines = {}
+    if args.engine in ("offline", "both"):
+        engines["offline"] = lambda c, s, cc: run_offline(c, s, cc, actuation_delay=True).metrics
+    if args.engine in ("can", "both"):
+        from .gateway import run_lockstep_metrics  # noqa: PLC0415
+
+        engines["can"] = run_lockstep_metrics
+    md, png, rows = run_report(cfg, profiles, scenarios, engines, Path(args.out))
+    if args.json:
+        print(json.dumps({"table": str(md), "figure": str(png), "rows": rows}))
+    else:
+        print(md.read_text())
+        print(f"table: {md}\nfigure: {png}")
+    return 0
+
+
 # ------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="cspr-hil", description="HIL drive gateway over CAN for a 3-cable suspended robot (MPC-EI on PIQP)")
@@ -140,6 +163,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", default="mpc-ei")
     _common(p)
     p.set_defaults(fn=cmd_bench)
+    p = sub.add_parser("report", help="compare controller profiles on scenarios: one markdown table, one PNG")
+    p.add_argument("--profiles", default=None, help="comma-separated profiles, e.g. mpc-ei,mpc-ei+reference_preview,mpc-ei-plus (default: the paper, each improvement alone, all)")
+    p.add_argument("--scenarios", default="line,circle,step")
+    p.add_argument("--engine", choices=("offline", "can", "both"), default="offline",
+                   help="offline (with the one-cycle RPDO delay) and/or the CAN loop in lockstep")
+    p.add_argument("--out", default="out/report")
+    _common(p)
+    p.set_defaults(fn=cmd_report)
     return ap
 
 
