@@ -22,6 +22,12 @@ def _controller_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solver", choices=("piqp", "hildreth"), default=None, help="QP solver (default: the profile's)")
 
 
+def _telemetry_args(p: argparse.ArgumentParser) -> None:
+    from . import telemetry as tel  # noqa: PLC0415
+
+    tel.add_arguments(p)
+
+
 def _progress(enabled: bool, total_label: str):
     if not enabled:
         return None
@@ -75,18 +81,14 @@ def cmd_sim(args) -> int:
     sc = cfg.scenario(args.scenario)
     cc = _selected_controller(cfg, args)
     name = sc.name or args.scenario
-    tele = None
-    res = None
-    try:
-        from . import telemetry as tel  # noqa: PLC0415
-        from .offline import Trajectory, rig_kinematics  # noqa: PLC0415
-        from .references import build_reference  # noqa: PLC0415
-        from .runlog import RunLog  # noqa: PLC0415
-    except ImportError:
-        tel = None
+    from .metrics import contour_errors as _ce  # noqa: PLC0415
+
+    def factory(log, ref):
+        return _telemetry(args, cfg, log, ref.path.polyline(1024), cc.period_s, f"sim-{name}", False,
+                          lambda pts: _ce(ref.path, pts))
+
     progress = _progress(sys.stderr.isatty() and not args.json, f"sim {name}")
-    res = run_offline(cfg, sc, cc, actuation_delay=args.delay, progress=progress,
-                      telemetry=None)
+    res = run_offline(cfg, sc, cc, actuation_delay=args.delay, progress=progress, telemetry_factory=factory)
     m = res.metrics
     out = Path(args.out) / f"sim-{name}-{args.controller}"
     out.mkdir(parents=True, exist_ok=True)
@@ -96,11 +98,13 @@ def cmd_sim(args) -> int:
     figs = write_figures(out, name, res.log, res.trajectory.reference.path, cfg.rig.cables.tension_min_N, cfg.rig.cables.tension_max_N, contour)
     summary = {"scenario": name, "controller": args.controller, "solver": cc.solver, "rate_hz": 1.0 / cc.period_s, **m,
                "out_dir": str(out), "figures": [str(f) for f in figs]}
+    if "telemetry" in res.info:
+        summary["telemetry"] = res.info["telemetry"]
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if args.json:
         print(json.dumps(summary))
     else:
-        _print_table(f"cspr-hil sim: {name} with {args.controller} ({cc.solver}), {m['steps']} steps", {k: v for k, v in summary.items() if k != "figures"})
+        _print_table(f"cspr-hil sim: {name} with {args.controller} ({cc.solver}), {m['steps']} steps", {k: v for k, v in summary.items() if not isinstance(v, (dict, list))})
         print(f"  figures: {', '.join(str(f) for f in figs)}")
     return 0
 
@@ -119,6 +123,103 @@ def cmd_bench(args) -> int:
     else:
         _print_table("cspr-hil bench (one run; medians/p99 on this machine)", out)
     return 0
+
+
+def _telemetry(args, cfg, log, path_poly, period_s, name, gateway, contour):
+    from . import telemetry as tel  # noqa: PLC0415
+
+    return tel.from_args(args, recording_name=name, rig=cfg.rig, log=log, reference_path_m=path_poly,
+                         tension_min_N=cfg.rig.cables.tension_min_N, tension_max_N=cfg.rig.cables.tension_max_N,
+                         period_s=period_s, gateway=gateway, contour_error=contour)
+
+
+def cmd_run(args) -> int:
+    """The gateway on a CAN bus: the built-in emulator on a virtual bus unless told otherwise."""
+    import os  # noqa: PLC0415
+
+    from drivers.canopen_cst import Cia402CstNetwork, make_bus  # noqa: PLC0415
+
+    from .buswatch import BusRecorder  # noqa: PLC0415
+    from .config import BusConfig  # noqa: PLC0415
+    from .gateway import Gateway  # noqa: PLC0415
+
+    cfg = _load(args)
+    sc = cfg.scenario(args.scenario)
+    cc = _selected_controller(cfg, args)
+    name = sc.name or args.scenario
+    external = args.interface is not None or args.channel is not None
+    if external:
+        bus_cfg = BusConfig(interface=args.interface or cfg.bus.interface, channel=args.channel or cfg.bus.channel,
+                            bitrate=args.bitrate or cfg.bus.bitrate)
+    else:
+        bus_cfg = BusConfig("virtual", f"cspr-hil-{os.getpid()}", args.bitrate or cfg.bus.bitrate)
+    emulate = (not external) or args.emulate
+    lockstep = args.lockstep
+    if lockstep and not emulate:
+        raise ConfigError("--lockstep", "lockstep", "lockstep needs the built-in emulator (it advances the plant per SYNC); drop --interface or add --emulate")
+    # everything that can be refused is checked before a bus opens
+    gw = Gateway(cfg, sc, cc, None, lockstep=lockstep, duration_s=args.duration,
+                 realtime_options=None if lockstep else {"timer_slack_ns": 1, "freeze_gc": True})
+    opened = []
+    emu = tele = rec = None
+    try:
+        gw_bus = make_bus(bus_cfg)
+        opened.append(gw_bus)
+        if emulate:
+            from sim.emulator import DriveEmulator  # noqa: PLC0415
+
+            emu_bus = make_bus(bus_cfg)
+            opened.append(emu_bus)
+            emu = DriveEmulator(cfg, emu_bus, timing="lockstep" if lockstep else "realtime", period_s=cc.period_s)
+            emu.start()
+        rec = BusRecorder(make_bus(bus_cfg), bus_cfg.bitrate, args.can_log)
+        net = Cia402CstNetwork(gw_bus, cfg.drives, cc.period_s)
+        gw.net = net
+        from .metrics import contour_errors  # noqa: PLC0415
+
+        tele = _telemetry(args, cfg, gw.log, gw.ref.path.polyline(1024), cc.period_s, f"run-{name}", True,
+                          lambda pts: contour_errors(gw.ref.path, pts))
+        gw.telemetry = tele
+        if tele is not None:
+            tele.start()
+        if not args.json:
+            print(f"cspr-hil run: {name} with {args.controller} at {1 / cc.period_s:.0f} Hz on {bus_cfg.interface}:{bus_cfg.channel}"
+                  f"{' (built-in emulator, ' + ('lockstep' if lockstep else 'real time') + ')' if emulate else ''}", file=sys.stderr)
+        bits0 = rec.mark()
+        res = gw.run()
+        bits = rec.mark()[0] - bits0[0]
+    finally:
+        for thing in (tele, emu, rec):
+            if thing is not None:
+                try:
+                    (thing.close if thing is tele else thing.stop)()
+                except Exception as e:  # noqa: BLE001
+                    print(f"cspr-hil: while stopping {type(thing).__name__}: {e}", file=sys.stderr)
+        for b in opened:
+            try:
+                b.shutdown()
+            except Exception:  # noqa: BLE001
+                pass
+    m = res.metrics
+    ctrl_time = max(m["cycles"], 1) * cc.period_s
+    summary = {"scenario": name, "controller": args.controller, "solver": cc.solver, "interface": bus_cfg.interface,
+               "channel": bus_cfg.channel, "lockstep": lockstep, **m,
+               "bus_load_percent": 100.0 * bits / ctrl_time / bus_cfg.bitrate}
+    if tele is not None:
+        summary["telemetry"] = tele.stats()
+    if args.can_log:
+        summary["can_log"] = str(args.can_log)
+    if emu is not None and hasattr(emu, "stats"):
+        try:
+            summary["emulator"] = emu.stats() if callable(emu.stats) else dict(emu.stats)
+        except Exception:  # noqa: BLE001
+            pass
+    if args.json:
+        print(json.dumps(summary, default=str))
+    else:
+        _print_table(f"cspr-hil run: {name}", {k: v for k, v in summary.items() if not isinstance(v, (dict, list))})
+    ok = m["stop_reason"] == "scenario completed"
+    return 0 if ok else 3
 
 
 def cmd_report(args) -> int:
@@ -156,6 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delay", action="store_true", help="apply each torque one cycle late, as a synchronous RPDO does")
     p.add_argument("--out", default="out", help="output directory (time series, figures, summary)")
     _common(p)
+    _telemetry_args(p)
     p.set_defaults(fn=cmd_sim)
 
     p = sub.add_parser("bench", help="benchmarks: MPC step (fast vs naive vs Hildreth), real-time factor")
@@ -163,6 +265,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", default="mpc-ei")
     _common(p)
     p.set_defaults(fn=cmd_bench)
+    p = sub.add_parser("run", help="the gateway over CAN (default: built-in emulator on a virtual bus, real time)")
+    p.add_argument("--scenario", required=True, help="scenario name (step, line, circle) or a .toml/.csv file")
+    _controller_args(p)
+    p.add_argument("--interface", default=None, help="python-can interface (socketcan, pcan, kvaser, remote, virtual...); default: built-in emulator")
+    p.add_argument("--channel", default=None, help="python-can channel (can0, vcan0, ws://127.0.0.1:PORT/ ...)")
+    p.add_argument("--bitrate", type=int, default=None)
+    p.add_argument("--emulate", action="store_true", help="also start the built-in emulator on the named bus")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--lockstep", action="store_true", help="emulator advances exactly Ts per SYNC (deterministic, faster than real time)")
+    g.add_argument("--realtime", action="store_true", help="wall-clock deadlines (the default)")
+    p.add_argument("--rate", type=float, default=None, help="control rate in Hz (500 reference; 1000 works)")
+    p.add_argument("--duration", type=float, default=None, help="scenario length in s (a closed path repeats; otherwise the end point is held)")
+    p.add_argument("--can-log", default=None, metavar="FILE", help="record every frame (.log candump, .asc, .blf, .csv, .trc)")
+    _common(p)
+    _telemetry_args(p)
+    p.set_defaults(fn=cmd_run)
+
     p = sub.add_parser("report", help="compare controller profiles on scenarios: one markdown table, one PNG")
     p.add_argument("--profiles", default=None, help="comma-separated profiles, e.g. mpc-ei,mpc-ei+reference_preview,mpc-ei-plus (default: the paper, each improvement alone, all)")
     p.add_argument("--scenarios", default="line,circle,step")

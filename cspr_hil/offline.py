@@ -62,7 +62,7 @@ def rig_kinematics(cfg: Config) -> CableKinematics:
 
 def run_offline(cfg: Config, scenario: ScenarioConfig, controller: ControllerConfig, *,
                 encoder_increments_per_rev: int = 0, actuation_delay: bool = False,
-                progress=None, telemetry=None) -> RunResult:
+                progress=None, telemetry_factory=None) -> RunResult:
     """Run one scenario offline and return the per-cycle log and the metrics."""
     from sim.plant import Plant  # noqa: PLC0415 - the plant lives in sim/
 
@@ -83,6 +83,10 @@ def run_offline(cfg: Config, scenario: ScenarioConfig, controller: ControllerCon
     eq22 = MotorTorque(rig.motors.inertia_kgm2, rig.motors.viscous_friction_Nms_per_rad, rig.motors.drum_radius_m)
     q = (2 * np.pi / encoder_increments_per_rev) if encoder_increments_per_rev else 0.0
     log = RunLog(n)
+    telemetry = telemetry_factory(log, ref) if telemetry_factory is not None else None
+    if telemetry is not None:
+        telemetry.start()
+        telemetry.event(0.0, f"offline run of {ref.name}: {controller.formulation}, solver {controller.solver}")
     applied = rig.motors.drum_radius_m * t_prev  # torque acting during the first cycle when delayed
     applied = np.asarray(applied, float)
     ref_off = 1 if (actuation_delay and controller.delay_compensation) else 0
@@ -123,6 +127,8 @@ def run_offline(cfg: Config, scenario: ScenarioConfig, controller: ControllerCon
         if progress is not None and k % 100 == 0:
             progress(k, n)
     wall = time.perf_counter() - wall0
+    if telemetry is not None:
+        telemetry.event((n - 1) * Ts, "scenario completed")
     m = summarize(ref.path, log.view("position_m"), log.view("reference_m"), log.view("tension_cmd_N"),
                   log.view("tension_actual_N")[1:], rig.cables.tension_min_N, rig.cables.tension_max_N)
     steps_us = log.view("mpc_step_us")
@@ -132,4 +138,7 @@ def run_offline(cfg: Config, scenario: ScenarioConfig, controller: ControllerCon
         "wall_s": wall,
         "realtime_factor": (n * Ts) / wall,
     })
-    return RunResult(log, m, traj, {"actuation_delay": actuation_delay})
+    info = {"actuation_delay": actuation_delay}
+    if telemetry is not None:
+        info["telemetry"] = telemetry.close()
+    return RunResult(log, m, traj, info)

@@ -1,0 +1,84 @@
+"""A passive listener on the bus: every frame counted (bus load) and, optionally, written to a
+CAN log that python-can's own tools read (candump ``.log``, ``.asc``, ``.blf``, ``.csv``,
+``.trc``). It opens its own bus instance, so it sees both directions of traffic and never
+touches the control loop's socket. Runs on python-can's Notifier thread."""
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import can
+
+from sim.wire import frame_bits
+
+
+class _BitCounter(can.Listener):
+    def __init__(self):
+        self.frames = 0
+        self.bits = 0
+        self.first_s = None
+        self.last_s = None
+        self._lock = threading.Lock()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_error_frame:
+            return
+        with self._lock:
+            self.frames += 1
+            self.bits += frame_bits(msg.dlc)
+            t = time.monotonic()
+            if self.first_s is None:
+                self.first_s = t
+            self.last_s = t
+
+
+class BusRecorder:
+    """Counts frame bits (worst-case stuffing, sim.wire.frame_bits) and records a CAN log."""
+
+    def __init__(self, bus: can.BusABC, bitrate: int, can_log: str | Path | None = None):
+        self.bus = bus
+        self.bitrate = bitrate
+        self.counter = _BitCounter()
+        listeners: list[can.Listener] = [self.counter]
+        self.path = Path(can_log) if can_log else None
+        self._logger = can.Logger(str(self.path)) if self.path else None
+        if self._logger is not None:
+            listeners.append(self._logger)
+        self._notifier = can.Notifier(bus, listeners, timeout=0.05)
+        self._stopped = False
+
+    def mark(self) -> tuple[int, float]:
+        """(bits so far, time) to measure a window."""
+        with self.counter._lock:
+            return self.counter.bits, time.monotonic()
+
+    def load_percent(self, since: tuple[int, float] | None = None) -> float:
+        c = self.counter
+        with c._lock:
+            if since is not None:
+                bits0, t0 = since
+                dt = time.monotonic() - t0
+                return 100.0 * (c.bits - bits0) / dt / self.bitrate if dt > 0 else 0.0
+            if c.first_s is None or c.last_s == c.first_s:
+                return 0.0
+            return 100.0 * c.bits / (c.last_s - c.first_s) / self.bitrate
+
+    def stop(self) -> None:
+        """Idempotent, never raises: flush and close the log, shut the listener's bus."""
+        if self._stopped:
+            return
+        self._stopped = True
+        try:
+            self._notifier.stop(timeout=1.0)
+        except Exception:  # noqa: BLE001
+            pass
+        if self._logger is not None:
+            try:
+                self._logger.stop()
+            except Exception:  # noqa: BLE001
+                pass
+        try:
+            self.bus.shutdown()
+        except Exception:  # noqa: BLE001
+            pass
