@@ -1,0 +1,652 @@
+"""Virtual CAN plant: three emulated CiA 402 drives on one python-can bus, driving one Plant.
+
+:class:`DriveEmulator` owns a thread that reads its bus, runs the three drives of
+:mod:`sim.drive` (NMT, SDO, power state machine, PDOs, heartbeat, EMCY) and advances the
+:class:`~sim.plant.Plant` with the drum torques they apply.
+
+Timing (``timing``, default ``config.emulator.timing``):
+
+* ``lockstep``: the plant advances only at SYNC, by exactly Ts (60C2h, else 1006h, else
+  ``period_s``): on SYNC k+1 the plant advances with the torque active since SYNC k, the TPDOs
+  are sampled and sent from the new state, then the RPDOs received during cycle k become
+  active. Deterministic; as fast as the master sends SYNC.
+* ``realtime``: the plant follows the monotonic clock (advanced in steps of at most Ts to each
+  SYNC, before every change of torque or brake, and at least every ``IDLE_ADVANCE_S``).
+  With ``config.emulator.wire_time`` every frame, both directions, is serialised on a modelled
+  bus at ``config.bus.bitrate`` (:mod:`sim.wire`): a received frame is acted on at the end of
+  its wire time, a sent one is handed to python-can at the end of its own; TPDOs and SDO
+  answers leave ``config.emulator.reply_delay_s`` after their trigger.
+
+Heartbeats, the heartbeat consumer, boot-up and ``delay_s`` hooks use the monotonic clock in
+both timings. The bus must be the emulator's own instance (not shared with a Notifier).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Mapping
+
+import can
+import numpy as np
+
+from cspr_hil.config import Config
+from cspr_hil.errors import ConfigError, CsprError, DriveError
+from drivers import cia402
+
+from .dictionary import DriveDictionary, load_definitions
+from .drive import Drive, gear_fraction
+from .faults import FaultHooks, FrameRule
+from .plant import Plant
+from .wire import WireModel, frame_bits
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENCODER_OFFSETS = (1_234_567, -7_654_321, 2_718_281)   # counts, fixed per drive
+IDLE_ADVANCE_S = 0.01         # realtime: the plant never lags the clock by more than this
+MAX_WAIT_S = 0.005            # longest blocking recv (hooks are applied within this)
+SEND_TIMEOUT_S = 0.005
+
+
+@dataclass
+class EmulatorStats:
+    """Counters of the emulator thread (read them after stop() or as a rough live view)."""
+
+    frames_in: int = 0
+    frames_out: int = 0
+    bits_in: int = 0
+    bits_out: int = 0
+    syncs: int = 0
+    dropped_in: int = 0
+    dropped_out: int = 0
+    delayed: int = 0
+    ignored: int = 0              # frames no drive listens to (unknown COB-ID, extended, RTR)
+    send_errors: int = 0
+    pool_misses: int = 0
+    last_reply_s: float = 0.0     # realtime: SYNC reception -> last TPDO handed to the bus
+    max_reply_s: float = 0.0
+    max_cycle_bits: int = 0       # bits of the busiest SYNC-to-SYNC interval
+    started_s: float = 0.0
+    stopped_s: float = 0.0
+    period_s: float = 0.0
+    lockstep: bool = True
+    bitrate: int = 1_000_000
+    _cycle_bits: int = field(default=0, repr=False)
+
+    def elapsed_s(self) -> float:
+        """Lockstep: SYNCs x Ts (emulated time); realtime: wall time since start."""
+        if self.lockstep:
+            return self.syncs * self.period_s
+        end = self.stopped_s or time.monotonic()
+        return max(0.0, end - self.started_s)
+
+    def bus_load(self) -> float:
+        """Fraction of bus time used by every frame seen (both directions, worst-case stuffing)."""
+        el = self.elapsed_s()
+        return (self.bits_in + self.bits_out) / (self.bitrate * el) if el > 0 else 0.0
+
+
+class _Pool:
+    """Reusable frames for copies that wait (wire queue, delays), one free list per length."""
+
+    def __init__(self, stats: EmulatorStats, per_length: int = 64):
+        self._stats = stats
+        self._free = [[can.Message(is_extended_id=False, data=bytearray(n)) for _ in range(per_length)] for n in range(9)]
+
+    def copy(self, msg: can.Message) -> can.Message:
+        n = msg.dlc
+        free = self._free[n]
+        if free:
+            m = free.pop()
+        else:
+            self._stats.pool_misses += 1
+            m = can.Message(is_extended_id=False, data=bytearray(n))
+        m.arbitration_id = msg.arbitration_id
+        m.dlc = n
+        m.data[:] = msg.data[:n] if len(msg.data) != n else msg.data
+        m.timestamp = msg.timestamp
+        return m
+
+    def release(self, msg: can.Message) -> None:
+        if len(msg.data) == msg.dlc and msg.dlc <= 8:
+            self._free[msg.dlc].append(msg)
+
+
+class DriveEmulator:
+    """Three emulated CiA 402 drives (``config.drives.node_ids``) on ``bus``, driving ``plant``.
+
+    ``parameters`` overrides factory values per node, e.g. ``{2: {(0x6076, 0): 2500}}``
+    (what a differently configured real drive would report). ``encoder_offset_counts`` is the
+    fixed absolute encoder reading at drum angle 0, per drive."""
+
+    def __init__(self, config: Config, bus: can.BusABC, *, plant: Plant | None = None, timing: str | None = None,
+                 period_s: float = 0.002, start_position_m=None,
+                 encoder_offset_counts: tuple[int, int, int] = DEFAULT_ENCODER_OFFSETS,
+                 parameters: Mapping[int, Mapping[tuple[int, int], int]] | None = None,
+                 boot_time_s: float = 0.02, wire_time: bool | None = None, reply_delay_s: float | None = None):
+        self.config = config
+        self.bus = bus
+        self.timing = timing or config.emulator.timing
+        if self.timing not in ("lockstep", "realtime"):
+            raise ConfigError("emulator.toml", "timing", f"must be 'lockstep' or 'realtime', got {self.timing!r}")
+        if not 0 < period_s <= 0.1:
+            raise ConfigError("DriveEmulator", "period_s", f"must be in (0, 0.1] s, got {period_s}")
+        self.lockstep = self.timing == "lockstep"
+        self.period_s = period_s
+        self.wire_time = (config.emulator.wire_time if wire_time is None else wire_time) and not self.lockstep
+        self.reply_delay_s = (config.emulator.reply_delay_s if reply_delay_s is None else reply_delay_s) if not self.lockstep else 0.0
+        dc = config.drives
+        if len(encoder_offset_counts) != len(dc.node_ids):
+            raise ConfigError("DriveEmulator", "encoder_offset_counts", f"needs one offset per drive ({len(dc.node_ids)})")
+
+        if plant is None:
+            plant = Plant(config.rig)
+            plant.reset(config.rig.geometry.home_m if start_position_m is None else start_position_m)
+        elif start_position_m is not None:
+            plant.reset(start_position_m)
+        self.plant = plant
+
+        eds = Path(config.emulator.eds_file)
+        if not eds.is_absolute():
+            eds = Path(config.directory) / eds
+        if not eds.is_file():
+            raise ConfigError(str(eds), "", "drive EDS not found (emulator.toml eds_file; the shipped one is configs/cspr_drive.eds)")
+        self.eds_path = eds
+
+        motor_revs, shaft_revs = gear_fraction(dc.gear_ratio)
+        base_factory = {
+            (cia402.OD_MOTOR_RATED_TORQUE, 0): dc.rated_torque,
+            (cia402.OD_POSITION_ENCODER_RESOLUTION, 1): dc.encoder_increments_per_rev,
+            (cia402.OD_POSITION_ENCODER_RESOLUTION, 2): 1,
+            (cia402.OD_GEAR_RATIO, 1): motor_revs,
+            (cia402.OD_GEAR_RATIO, 2): shaft_revs,
+            (cia402.OD_SI_UNIT_VELOCITY, 0): cia402.SI_VELOCITY_RPM if dc.velocity_unit == "rpm" else cia402.SI_VELOCITY_INC_PER_S,
+        }
+        parameters = dict(parameters or {})
+        unknown = set(parameters) - set(dc.node_ids)
+        if unknown:
+            raise ConfigError("DriveEmulator", "parameters", f"node(s) {sorted(unknown)} are not drives; node_ids = {dc.node_ids}")
+        unit_Nm = 1e-3 if dc.rated_torque_unit == "mNm" else 1e-6
+
+        self.stats = EmulatorStats(period_s=period_s, lockstep=self.lockstep, bitrate=config.bus.bitrate)
+        self._pool = _Pool(self.stats)
+        self._commands: queue.SimpleQueue = queue.SimpleQueue()
+        self._scheduled: list[tuple[int, int, Callable]] = []
+        self._seq = 0
+        self.faults = FaultHooks(self._submit)
+        self.drives: list[Drive] = []
+        self._by_node: dict[int, Drive] = {}
+        for i, node in enumerate(dc.node_ids):
+            defs, indices = load_definitions(eds, node)
+            factory = dict(base_factory)
+            for key, value in parameters.get(node, {}).items():
+                if tuple(key) not in defs:
+                    raise ConfigError("DriveEmulator", f"parameters[{node}]", f"object {key[0]:04X}h sub {key[1]} is not in {eds.name}")
+                factory[tuple(key)] = int(value)
+            d = Drive(node, i, DriveDictionary(defs, indices), factory=factory, rated_torque_unit_Nm=unit_Nm,
+                      encoder_offset_counts=encoder_offset_counts[i], brakes=config.emulator.brakes,
+                      boot_time_s=boot_time_s, default_period_s=period_s, send=self._send,
+                      on_pdo_layout=self._layout_changed)
+            d.set_sampler(self._sampler(d))
+            self.drives.append(d)
+            self._by_node[node] = d
+
+        self._torque = np.zeros(len(self.drives))
+        self._brakes = np.array([d.brake_engaged for d in self.drives], dtype=bool)
+        self.plant.set_brakes(self._brakes)
+        self._plant_t = 0.0
+        self.time_s = 0.0                     # emulated time (lockstep: SYNCs x Ts)
+        self.sync_count = 0
+        self._dispatch: dict[int, list] = {}
+        self._layout_dirty = True
+        self._wire = WireModel(config.bus.bitrate) if self.wire_time else None
+        self._timed: list[tuple[float, int, str, can.Message]] = []      # (release_t, seq, direction, msg)
+        self._cycled: list[list] = []                                     # [remaining SYNCs, seq, direction, msg]
+        self._flood: tuple[int, int, int, can.Message] | None = None     # (per_sync, syncs left, _, msg)
+        self._event_t = 0.0
+        self._in_sync = False
+        self._sync_rx_t = 0.0
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._stopped = False
+        self.error: BaseException | None = None
+
+    # ===== life cycle ==========================================================================
+    def __enter__(self) -> "DriveEmulator":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        """Power the drives on (boot-up after ``boot_time_s``) and start the emulator thread."""
+        if self._stopped:
+            raise CsprError("this DriveEmulator was stopped; build a new one to emulate again")
+        if self._thread is not None:
+            return
+        t0 = time.monotonic()
+        self.stats.started_s = t0
+        self._plant_t = t0
+        for d in self.drives:
+            d.power_on(t0)
+        self._thread = threading.Thread(target=self._run, name="cspr-drive-emulator", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop and join the thread (idempotent, never raises). The bus stays open (caller's)."""
+        try:
+            self._stopped = True
+            self._stop.set()
+            th = self._thread
+            if th is not None and th is not threading.current_thread():
+                th.join(timeout=5.0)
+                if th.is_alive():
+                    log.error("drive emulator thread did not stop within 5 s")
+            if not self.stats.stopped_s:
+                self.stats.stopped_s = time.monotonic()
+        except Exception:  # noqa: BLE001 - stop() must never raise
+            log.exception("error while stopping the drive emulator")
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # ===== public helpers =======================================================================
+    def drive(self, node: int) -> Drive:
+        try:
+            return self._by_node[node]
+        except KeyError:
+            raise DriveError(f"node {node} is not an emulated drive (node_ids = {tuple(self._by_node)})") from None
+
+    def snapshot(self) -> dict:
+        """Consistent copy of the plant state and the drives' outputs (taken between events)."""
+        with self._lock:
+            p = self.plant
+            return {
+                "sync_count": self.sync_count,
+                "time_s": self.time_s,
+                "position_m": p.position_m.copy(),
+                "velocity_m_s": p.velocity_m_s.copy(),
+                "motor_angle_rad": p.motor_angle_rad.copy(),
+                "motor_speed_rad_s": p.motor_speed_rad_s.copy(),
+                "tension_N": p.tension_N.copy(),
+                "torque_Nm": self._torque.copy(),
+                "brakes": self._brakes.copy(),
+                "states": {d.node_id: d.state for d in self.drives},
+                "nmt": {d.node_id: d.nmt for d in self.drives},
+            }
+
+    def drive_stats(self) -> dict[int, dict[str, int]]:
+        return {d.node_id: {"rpdo_missed": d.rpdo_missed, "rpdo_overwritten": d.rpdo_overwritten,
+                            "length_errors": d.length_errors, "sdo_requests": d.sdo_requests,
+                            "sdo_aborts": d.sdo_aborts} for d in self.drives}
+
+    def _submit(self, at_sync: int | None, fn: Callable) -> None:
+        self._commands.put((at_sync, fn))
+
+    def start_flood(self, cob_id: int, per_sync: int, syncs: int, dlc: int) -> None:
+        msg = can.Message(arbitration_id=cob_id, data=bytearray((0xA5 ^ k) & 0xFF for k in range(dlc)), is_extended_id=False)
+        self._flood = (per_sync, syncs, 0, msg)
+
+    # ===== thread ===============================================================================
+    def _run(self) -> None:
+        bus = self.bus
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic()
+                deadline = self._next_deadline()
+                wait = MAX_WAIT_S if deadline is None else min(MAX_WAIT_S, max(0.0, deadline - now))
+                msg = bus.recv(wait)
+                now = time.monotonic()
+                with self._lock:
+                    self._drain_commands(now)
+                    if msg is not None:
+                        self._on_receive(msg, now)
+                    self._run_due(now)
+        except Exception as e:  # noqa: BLE001 - recorded for the owner, the thread ends
+            self.error = e
+            log.exception("drive emulator thread failed")
+
+    def _drain_commands(self, now: float) -> None:
+        while True:
+            try:
+                at_sync, fn = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if at_sync is None or at_sync <= self.sync_count:
+                fn(self, now)
+                self._apply_outputs(now)
+            else:
+                self._seq += 1
+                self._scheduled.append((at_sync, self._seq, fn))
+                self._scheduled.sort(key=lambda e: (e[0], e[1]))
+
+    def _next_deadline(self) -> float | None:
+        ds = [d.next_deadline() for d in self.drives]
+        if self._timed:
+            ds.append(self._timed[0][0])
+        if self._wire is not None:
+            ds.append(self._wire.next_event())
+        if not self.lockstep:
+            ds.append(self._plant_t + IDLE_ADVANCE_S)
+        ds = [d for d in ds if d is not None]
+        return min(ds) if ds else None
+
+    def _run_due(self, now: float) -> None:
+        if self._wire is not None:
+            while True:
+                item = self._wire.pop_done(now, lambda it: it[1].dlc)
+                if item is None:
+                    break
+                end = self._wire.bus_free_t
+                direction, msg = item
+                if direction == "in":
+                    self._process(msg, end)
+                else:
+                    self._bus_send(msg)
+                    self._pool.release(msg)
+        while self._timed and self._timed[0][0] <= now:
+            _, _, direction, msg = self._timed.pop(0)
+            self._release(direction, msg, now)
+        for d in self.drives:
+            dl = d.next_deadline()
+            if dl is not None and dl <= now:
+                self._event_t = now
+                d.run_timers(now)
+        if not self.lockstep and now - self._plant_t >= IDLE_ADVANCE_S:
+            self._advance_to(now)
+        self._apply_outputs(now)
+
+    # ===== reception ============================================================================
+    def _on_receive(self, msg: can.Message, now: float) -> None:
+        st = self.stats
+        if msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame:
+            st.ignored += 1
+            return
+        rules = self.faults.rules
+        if rules:
+            rule = self._match(rules, msg, "in")
+            if rule is not None:
+                if rule.action == "drop":
+                    st.dropped_in += 1
+                    return
+                st.delayed += 1
+                self._hold(rule, "in", msg, now)
+                return
+        if self._wire is not None:
+            self._wire.submit(now, msg.arbitration_id, ("in", msg))
+        else:
+            self._process(msg, now)
+
+    def _process(self, msg: can.Message, t: float) -> None:
+        st = self.stats
+        st.frames_in += 1
+        bits = frame_bits(msg.dlc)
+        st.bits_in += bits
+        st._cycle_bits += bits
+        self._event_t = t
+        cob = msg.arbitration_id
+        if cob == cia402.COB_SYNC:
+            self._on_sync(t)
+            return
+        if self._layout_dirty:
+            self._rebuild_dispatch()
+        if cob == cia402.COB_NMT:
+            if msg.dlc == 2:
+                cmd, node = msg.data[0], msg.data[1]
+                for d in self.drives:
+                    if node == 0 or node == d.node_id:
+                        d.on_nmt(cmd, t)
+        elif cia402.COB_SDO_RX < cob <= cia402.COB_SDO_RX + 0x7F and (cob - cia402.COB_SDO_RX) in self._by_node:
+            self._by_node[cob - cia402.COB_SDO_RX].on_sdo(msg.data, msg.dlc, t)
+        elif cia402.COB_HEARTBEAT < cob <= cia402.COB_HEARTBEAT + 0x7F and msg.dlc >= 1:
+            for d in self.drives:
+                d.on_heartbeat(cob - cia402.COB_HEARTBEAT, t)
+        else:
+            targets = self._dispatch.get(cob)
+            if targets is None:
+                st.ignored += 1
+                return
+            if not self.lockstep:
+                self._advance_to(t)
+            for d, p in targets:
+                d.on_rpdo(p, msg.data, msg.dlc, t)
+        self._apply_outputs(t)
+
+    def _layout_changed(self) -> None:
+        self._layout_dirty = True
+
+    def _rebuild_dispatch(self) -> None:
+        table: dict[int, list] = {}
+        for d in self.drives:
+            for p in d.rpdos:
+                if p.valid:
+                    table.setdefault(p.cob_id, []).append((d, p))
+        self._dispatch = table
+        self._layout_dirty = False
+
+    # ===== SYNC =================================================================================
+    def _cycle_period(self) -> float:
+        return self.drives[0].period_s
+
+    def _on_sync(self, t: float) -> None:
+        st = self.stats
+        self.sync_count += 1
+        st.syncs += 1
+        st.max_cycle_bits = max(st.max_cycle_bits, st._cycle_bits)
+        st._cycle_bits = frame_bits(0)
+        self._sync_rx_t = t
+        while self._scheduled and self._scheduled[0][0] <= self.sync_count:
+            _, _, fn = self._scheduled.pop(0)
+            fn(self, t)
+        if self._layout_dirty:
+            self._rebuild_dispatch()
+        if self._flood is not None:
+            per_sync, left, _, fmsg = self._flood
+            for _ in range(per_sync):
+                self._send(fmsg)
+            self._flood = (per_sync, left - 1, 0, fmsg) if left > 1 else None
+        # 1. plant: lockstep exactly one Ts with the torque active since the last SYNC
+        if self.lockstep:
+            ts = self._cycle_period()
+            self._apply_outputs(t)
+            self.plant.step(self._torque, ts)
+            self.time_s += ts
+        else:
+            self._advance_to(t)
+        # 2. sample and send TPDOs, then RPDOs of the last cycle become active
+        theta = self.plant.motor_angle_rad
+        omega = self.plant.motor_speed_rad_s
+        self._in_sync = True
+        try:
+            for d in self.drives:
+                d.check_speed(float(omega[d.index]), t)
+                d.sample(float(theta[d.index]), float(omega[d.index]))
+            for d in self.drives:
+                d.on_sync(t)
+        finally:
+            self._in_sync = False
+        self._apply_outputs(t)
+        # 3. frames held for a number of cycles
+        if self._cycled:
+            due = []
+            for e in self._cycled:
+                e[0] -= 1
+                if e[0] <= 0:
+                    due.append(e)
+            if due:
+                self._cycled = [e for e in self._cycled if e[0] > 0]
+                for _, _, direction, msg in due:
+                    self._release(direction, msg, t)
+
+    def _sampler(self, d: Drive) -> Callable[[], None]:
+        def sample_now() -> None:
+            d.sample(float(self.plant.motor_angle_rad[d.index]), float(self.plant.motor_speed_rad_s[d.index]))
+        return sample_now
+
+    # ===== plant ================================================================================
+    def _advance_to(self, t: float) -> None:
+        """Realtime: integrate the plant from its time to ``t`` with the active inputs."""
+        dt = t - self._plant_t
+        if dt <= 0.0:
+            return
+        ts = self._cycle_period()
+        n = max(1, math.ceil(dt / ts - 1e-9))
+        h = dt / n
+        for _ in range(n):
+            self.plant.step(self._torque, h)
+        self._plant_t = t
+        self.time_s += dt
+
+    def _apply_outputs(self, t: float) -> None:
+        """Hand the drives' torques and brakes to the plant (realtime: after catching up to t)."""
+        torque, brakes = self._torque, self._brakes
+        changed_t = changed_b = False
+        for d in self.drives:
+            i = d.index
+            if torque[i] != d.torque_Nm:
+                changed_t = True
+            if brakes[i] != d.brake_engaged:
+                changed_b = True
+        if not (changed_t or changed_b):
+            return
+        if not self.lockstep:
+            self._advance_to(t)
+        for d in self.drives:
+            torque[d.index] = d.torque_Nm
+            brakes[d.index] = d.brake_engaged
+        if changed_b:
+            self.plant.set_brakes(brakes)
+
+    # ===== transmission =========================================================================
+    @staticmethod
+    def _match(rules: list[FrameRule], msg: can.Message, direction: str) -> FrameRule | None:
+        for r in rules:
+            if r.take(msg.arbitration_id, msg.data, direction):
+                return r
+        return None
+
+    def _hold(self, rule: FrameRule, direction: str, msg: can.Message, now: float) -> None:
+        held = self._pool.copy(msg) if direction == "out" else msg
+        self._seq += 1
+        if rule.delay_cycles > 0:
+            self._cycled.append([rule.delay_cycles, self._seq, direction, held])
+        else:
+            self._timed.append((now + rule.delay_s, self._seq, direction, held))
+            self._timed.sort(key=lambda e: (e[0], e[1]))
+
+    def _release(self, direction: str, msg: can.Message, now: float) -> None:
+        if direction == "in":
+            if self._wire is not None:
+                self._wire.submit(now, msg.arbitration_id, ("in", msg))
+            else:
+                self._process(msg, now)
+        else:
+            self._transmit(msg, now, owned=True)
+
+    def _send(self, msg: can.Message) -> None:
+        """Drives' output: fault rules, then the wire model or the bus."""
+        rules = self.faults.rules
+        now = self._event_t
+        if rules:
+            rule = self._match(rules, msg, "out")
+            if rule is not None:
+                if rule.action == "drop":
+                    self.stats.dropped_out += 1
+                    return
+                self.stats.delayed += 1
+                self._hold(rule, "out", msg, now)
+                return
+        ready = now
+        if self.reply_delay_s and (self._in_sync or cia402.COB_SDO_TX < msg.arbitration_id <= cia402.COB_SDO_TX + 0x7F):
+            ready = now + self.reply_delay_s
+        if ready > now:
+            self._seq += 1
+            self._timed.append((ready, self._seq, "out", self._pool.copy(msg)))
+            self._timed.sort(key=lambda e: (e[0], e[1]))
+            return
+        self._transmit(msg, now, owned=False)
+
+    def _transmit(self, msg: can.Message, now: float, owned: bool) -> None:
+        if self._wire is not None:
+            self._wire.submit(now, msg.arbitration_id, ("out", msg if owned else self._pool.copy(msg)))
+            return
+        self._bus_send(msg)
+        if owned:
+            self._pool.release(msg)
+
+    def _bus_send(self, msg: can.Message) -> None:
+        st = self.stats
+        try:
+            self.bus.send(msg, timeout=SEND_TIMEOUT_S)
+        except can.CanError as e:
+            st.send_errors += 1
+            if st.send_errors in (1, 10, 100, 1000):
+                log.warning("emulator: send of 0x%03X failed (%s); %d send errors so far", msg.arbitration_id, e, st.send_errors)
+            return
+        st.frames_out += 1
+        bits = frame_bits(msg.dlc)
+        st.bits_out += bits
+        st._cycle_bits += bits
+        if self._sync_rx_t and frame_kind_is_pdo(msg.arbitration_id):
+            reply = time.monotonic() - self._sync_rx_t
+            st.last_reply_s = reply
+            if reply > st.max_reply_s and not self.lockstep:
+                st.max_reply_s = reply
+
+
+def frame_kind_is_pdo(cob_id: int) -> bool:
+    return 0x181 <= cob_id <= 0x4FF and (cob_id & 0x780) in (0x180, 0x280, 0x380, 0x480)
+
+
+# ===== process entry point (cspr-hil emulate) ====================================================
+def run_emulator_process(config: Config, interface: str | None = None, channel: str | None = None, *,
+                         timing: str | None = None, period_s: float = 0.002, bus_kwargs: dict | None = None,
+                         stop_event: threading.Event | None = None, status: Callable[[str], None] | None = print,
+                         status_interval_s: float = 0.0) -> EmulatorStats:
+    """Play the three drives on ``interface``/``channel`` (default ``config.bus``) until SIGINT
+    or SIGTERM (or ``stop_event``); returns the counters. Opens and shuts down its own bus."""
+    interface = interface or config.bus.interface
+    channel = channel or config.bus.channel
+    try:
+        bus = can.Bus(interface=interface, channel=channel, **(bus_kwargs or {}))
+    except (can.CanError, OSError, ValueError, ImportError) as e:
+        raise DriveError(f"emulator: cannot open CAN bus {interface}:{channel} ({e}); check bus.toml or --interface/--channel, "
+                         "and that the interface exists (ip link show) or the remote server runs") from None
+    stop = stop_event or threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda signum, frame: stop.set())
+    emu = None
+    try:
+        emu = DriveEmulator(config, bus, timing=timing, period_s=period_s)
+        emu.start()
+        if status:
+            status(f"emulating CiA 402 drives {', '.join(map(str, config.drives.node_ids))} on {interface}:{channel} "
+                   f"({emu.timing}{', wire time' if emu.wire_time else ''}); Ctrl-C to stop")
+        last = time.monotonic()
+        while not stop.wait(0.1):
+            if emu.error is not None:
+                raise DriveError(f"emulator thread failed: {emu.error!r}")
+            if status and status_interval_s and time.monotonic() - last >= status_interval_s:
+                last = time.monotonic()
+                s = emu.stats
+                status(f"syncs {s.syncs}  frames in/out {s.frames_in}/{s.frames_out}  bus load {100 * s.bus_load():.1f} %")
+        return emu.stats
+    finally:
+        if emu is not None:
+            emu.stop()
+        try:
+            bus.shutdown()
+        except Exception:  # noqa: BLE001
+            log.exception("emulator: bus shutdown failed")
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
