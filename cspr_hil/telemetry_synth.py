@@ -1,0 +1,122 @@
+"""A synthetic RunLog of the circle scenario, for telemetry tests, benchmarks and screenshots.
+
+Not a simulator: the load follows the reference with a fixed lag, tensions are the quasi-static
+solution of V(p) T = m (g - a) clipped to [T_min, T_max] (facts.md, model notes), torques are
+T r. Enough to exercise every entity with plausible numbers; use `cspr-hil sim` for real runs.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from drivers.cia402 import STATE_CODE, State
+
+from .config import RigConfig
+from .runlog import RunLog
+
+
+def circle_reference(home_m, radius_m: float, move_s: float, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal circle about ``home_m`` from home + [r, 0, 0], 5th-degree timing over ``move_s``.
+
+    Returns (position (n, 3), acceleration (n, 3)).
+    """
+    tau = np.clip(np.asarray(t_s, dtype=float) / move_s, 0.0, 1.0)
+    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+    ds = (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / move_s
+    dds = (60 * tau - 180 * tau**2 + 120 * tau**3) / move_s**2
+    phi, dphi, ddphi = 2 * np.pi * s, 2 * np.pi * ds, 2 * np.pi * dds
+    c = np.asarray(home_m, dtype=float)
+    p = c + radius_m * np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], axis=1)
+    a = radius_m * np.stack([-np.sin(phi) * ddphi - np.cos(phi) * dphi**2,
+                             np.cos(phi) * ddphi - np.sin(phi) * dphi**2, np.zeros_like(phi)], axis=1)
+    return p, a
+
+
+def synthetic_circle_log(rig: RigConfig, *, period_s: float = 0.002, duration_s: float = 6.0,
+                         radius_m: float = 0.4, move_s: float = 5.0, dwell_s: float = 0.5,
+                         gateway: bool = True, seed: int = 1) -> tuple[RunLog, np.ndarray]:
+    """A full RunLog (count == capacity) and the reference path polyline (m, 3)."""
+    rng = np.random.default_rng(seed)
+    n = int(round(duration_s / period_s))
+    log = RunLog(capacity=n)
+    t = np.arange(n) * period_s
+    ref, _ = circle_reference(rig.geometry.home_m, radius_m, move_s, t - dwell_s)
+    lag_s = 0.015
+    pos, acc = circle_reference(rig.geometry.home_m, radius_m, move_s, t - dwell_s - lag_s)
+    pos = pos + rng.normal(0.0, 2e-5, pos.shape)
+    vel = np.gradient(pos, period_s, axis=0)
+    A = rig.anchors
+    m = rig.load.mass_kg
+    g = rig.gravity
+    u = pos[:, None, :] - A[None, :, :]                     # (n, 3 cables, 3)
+    rho = np.linalg.norm(u, axis=2)
+    V = np.transpose(u / rho[:, :, None], (0, 2, 1))        # columns u_i
+    T = np.linalg.solve(V, (m * (g[None] - acc))[:, :, None])[:, :, 0]
+    t_cmd = np.clip(T, rig.cables.tension_min_N, rig.cables.tension_max_N)
+    r = np.asarray(rig.motors.drum_radius_m)
+    rho0 = np.linalg.norm(np.asarray(rig.geometry.home_m) - A, axis=1)
+    theta = (rho0[None] - rho) / r[None]
+    log.t_s[:] = t
+    log.position_m[:] = pos
+    log.velocity_m_s[:] = vel
+    log.reference_m[:] = ref
+    log.tension_cmd_N[:] = t_cmd
+    log.tension_actual_N[:] = t_cmd + rng.normal(0.0, 0.2, t_cmd.shape)
+    log.torque_cmd_Nm[:] = t_cmd * r[None]
+    log.motor_angle_rad[:] = theta
+    log.motor_speed_rad_s[:] = np.gradient(theta, period_s, axis=0)
+    log.mpc_step_us[:] = 55.0 + rng.gamma(2.0, 4.0, n)
+    log.qp_status[:] = 1
+    if gateway:
+        log.lateness_us[:] = rng.gamma(1.5, 3.0, n)
+        log.compute_us[:] = 140.0 + rng.gamma(2.0, 10.0, n)
+        log.slack_us[:] = period_s * 1e6 - log.compute_us - log.lateness_us
+        log.missed_deadlines[:] = 0
+        log.feedback_timeouts[:] = 0
+        states = np.full(n, STATE_CODE[State.OPERATION_ENABLED], dtype=np.int16)
+        for j, st in enumerate((State.SWITCH_ON_DISABLED, State.READY_TO_SWITCH_ON, State.SWITCHED_ON)):
+            states[j * 5:(j + 1) * 5] = STATE_CODE[st]
+        log.drive_state[:] = states[:, None]
+    log.count = n
+    path_t = np.linspace(0.0, move_s, 2001)
+    path, _ = circle_reference(rig.geometry.home_m, radius_m, move_s, path_t)
+    return log, path
+
+
+def record(path, *, gateway: bool = True, period_s: float = 0.002, paced: bool = True) -> dict:
+    """Stream a synthetic circle run through :class:`~cspr_hil.telemetry.Telemetry` into ``path``."""
+    import argparse  # noqa: PLC0415
+    import time  # noqa: PLC0415
+
+    from . import telemetry  # noqa: PLC0415
+    from .config import load_config  # noqa: PLC0415
+
+    rig = load_config().rig
+    src, ref_path = synthetic_circle_log(rig, period_s=period_s, gateway=gateway)
+    log = RunLog(capacity=src.count)
+    parser = argparse.ArgumentParser()
+    telemetry.add_arguments(parser)
+    tel = telemetry.from_args(parser.parse_args(["--save", str(path)]), recording_name="synthetic circle",
+                              rig=rig, log=log, reference_path_m=ref_path, tension_min_N=rig.cables.tension_min_N,
+                              tension_max_N=rig.cables.tension_max_N, period_s=period_s, gateway=gateway)
+    tel.start()
+    tel.event(0.0, "synthetic circle run (not a simulation)")
+    nxt = time.perf_counter()
+    try:
+        for k in range(src.count):
+            for name in RunLog.ARRAYS:
+                getattr(log, name)[k] = getattr(src, name)[k]
+            tel.publish(k)
+            log.count = k + 1
+            if paced:
+                nxt += period_s
+                time.sleep(max(0.0, nxt - time.perf_counter()))
+        tel.event(float(log.t_s[log.count - 1]), "stop: scenario finished")
+    finally:
+        stats = tel.close()
+    return stats
+
+
+if __name__ == "__main__":
+    import sys
+
+    print(record(sys.argv[1] if len(sys.argv) > 1 else "synthetic_circle.rrd"))
