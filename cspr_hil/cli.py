@@ -133,9 +133,24 @@ def _telemetry(args, cfg, log, path_poly, period_s, name, gateway, contour):
                          period_s=period_s, gateway=gateway, contour_error=contour)
 
 
+def _wait_booted(emu, timeout_s: float = 5.0) -> None:
+    """Like a lab waiting for the drives' boot-up messages after power-on."""
+    import time  # noqa: PLC0415
+
+    from sim.drive import NmtState  # noqa: PLC0415
+
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if all(s is not NmtState.BOOTING for s in emu.snapshot()["nmt"].values()):
+            return
+        time.sleep(0.005)
+    raise CsprError(f"emulated drives did not boot within {timeout_s} s")
+
+
 def cmd_run(args) -> int:
     """The gateway on a CAN bus: the built-in emulator on a virtual bus unless told otherwise."""
     import os  # noqa: PLC0415
+    import time  # noqa: PLC0415
 
     from drivers.canopen_cst import Cia402CstNetwork, make_bus  # noqa: PLC0415
 
@@ -172,6 +187,7 @@ def cmd_run(args) -> int:
             opened.append(emu_bus)
             emu = DriveEmulator(cfg, emu_bus, timing="lockstep" if lockstep else "realtime", period_s=cc.period_s)
             emu.start()
+            _wait_booted(emu)
         rec = BusRecorder(make_bus(bus_cfg), bus_cfg.bitrate, args.can_log)
         net = Cia402CstNetwork(gw_bus, cfg.drives, cc.period_s)
         gw.net = net

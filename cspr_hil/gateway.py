@@ -189,7 +189,7 @@ class Gateway:
     REST_SPEED_M_S = 2e-3
 
     def __init__(self, cfg: Config, scenario: ScenarioConfig, controller: ControllerConfig, network: DriveNetwork, *,
-                 lockstep: bool, telemetry=None, duration_s: float | None = None, lockstep_timeout_s: float = 2.0,
+                 lockstep: bool, telemetry=None, duration_s: float | None = None, lockstep_timeout_s: float = 0.2,
                  realtime_options: dict | None = None, clock=None, on_event=None):
         self.cfg, self.cc, self.net = cfg, controller, network
         self.lockstep = lockstep
@@ -236,6 +236,7 @@ class Gateway:
         self.qp_fallbacks = 0
         self.missed_deadlines = 0
         self._sched = None
+        self._k_stop = None
 
     # ----- events --------------------------------------------------------------------------
     def _event(self, text: str, level: str = "INFO") -> None:
@@ -297,7 +298,7 @@ class Gateway:
             net.start_cycle(t0 + self.Ts)
             ok = net.wait_feedback(t0 + self._fb_timeout)
         else:
-            net.start_cycle()
+            net.start_cycle(math.inf)            # nothing is late in lockstep: SYNC waits for us
             ok = net.wait_feedback(time.monotonic() + self.lockstep_timeout_s)
         return lateness, ok
 
@@ -471,6 +472,10 @@ class Gateway:
 
     def _record_hold(self, k, p, v, lateness, tc0):
         """The cycle in which a stop was decided: command the hold tensions at once."""
+        if self.phase in (Phase.APPROACH, Phase.SCENARIO) and hasattr(self, "traj"):
+            self.log.reference_m[k] = self.traj.pos[min(k - self._k_first, len(self.traj.pos) - 1)]
+        else:
+            self.log.reference_m[k] = p
         T = self._hold_tensions(p, v)
         torque = self.rig.motors.drum_radius_m * T
         try:
@@ -480,7 +485,6 @@ class Gateway:
         self._end_cycle(k, p, v, T, torque, 0.0, 0, lateness, tc0)
 
     def _end_cycle_hold(self, k, p, v, lateness, tc0):
-        self.log.reference_m[k] = self.traj.pos[min(k - self._k_first, len(self.traj.pos) - 1)]
         self._record_hold(k, p, v, lateness, tc0)
 
     # ----- the stop sequence ------------------------------------------------------------------
@@ -491,6 +495,7 @@ class Gateway:
             return
         self._stopped = True
         self.stop_reason = reason
+        self._k_stop = self.log.count if k is None else k
         self.phase = Phase.STOPPING
         try:
             self._event(f"stop: {reason}", level)
@@ -571,6 +576,8 @@ class Gateway:
         n = log.count
         k0 = self.k0
         end = min(n, k0 + (self.traj.n - self.traj.k0 if hasattr(self, "traj") else 0))
+        if self._k_stop is not None:
+            end = min(end, self._k_stop)
         m = {"cycles": n, "scenario_cycles": max(0, end - k0), "stop_reason": self.stop_reason,
              "rate_hz": 1.0 / self.Ts, "feedback_timeouts": self.feedback_timeouts,
              "qp_fallbacks": self.qp_fallbacks, "missed_deadlines": self.missed_deadlines,
