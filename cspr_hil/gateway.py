@@ -219,6 +219,11 @@ class Gateway:
             rig.workspace.min_m, rig.workspace.max_m))
         self.eq22 = MotorTorque(rig.motors.inertia_kgm2, rig.motors.viscous_friction_Nms_per_rad, rig.motors.drum_radius_m)
         self.ctrl = make_controller(controller, rig)
+        # The drives zero their encoders at bring-up with the load at the known home pose (the
+        # cable offsets of Eq. 3), so the approach starts at home: plan it now, off the loop.
+        self.traj = build_run_trajectory(cfg, self.ref, np.asarray(rig.geometry.home_m, float), self.Ts,
+                                         controller.prediction_horizon, self.kin, duration_s)
+        self.ctrl.prepare(self.traj.pos, self.traj.acc)
         cap = int((self.ENABLE_MAX_S + 20.0 + self.HOLD_MAX_S + self.BRAKE_ENGAGE_S + self.DISABLE_MAX_S + 1.0) / self.Ts) + n_s
         self.log = RunLog(cap)
         self.k0 = 0
@@ -378,8 +383,7 @@ class Gateway:
         enable_cycles = 0
         hold_cycles = 0
         brake_release_at = None
-        p_start = None
-        traj = None
+        traj = self.traj
         j = 0
         alpha = np.zeros(3)
         while True:
@@ -418,11 +422,8 @@ class Gateway:
                         brake_release_at = k
                         self._event("drives Operation Enabled and holding torque: brakes released")
                     if brake_release_at is not None and (k - brake_release_at) * Ts >= self.BRAKE_SETTLE_S:
-                        p_start = p.copy()
-                        traj = build_run_trajectory(self.cfg, self.ref, p_start, Ts, self.cc.prediction_horizon, self.kin, self.duration_s)
-                        self.ctrl.prepare(traj.pos, traj.acc)
+                        traj = self.traj
                         self.ctrl.reset(p, v, tension)
-                        self.traj = traj
                         self.k0 = k + 1 + traj.k0
                         self._k_first = k + 1
                         self.phase = Phase.APPROACH if traj.k0 > 0 else Phase.SCENARIO
@@ -472,7 +473,7 @@ class Gateway:
 
     def _record_hold(self, k, p, v, lateness, tc0):
         """The cycle in which a stop was decided: command the hold tensions at once."""
-        if self.phase in (Phase.APPROACH, Phase.SCENARIO) and hasattr(self, "traj"):
+        if self.phase in (Phase.APPROACH, Phase.SCENARIO):
             self.log.reference_m[k] = self.traj.pos[min(k - self._k_first, len(self.traj.pos) - 1)]
         else:
             self.log.reference_m[k] = p
@@ -575,7 +576,7 @@ class Gateway:
         log = self.log
         n = log.count
         k0 = self.k0
-        end = min(n, k0 + (self.traj.n - self.traj.k0 if hasattr(self, "traj") else 0))
+        end = min(n, k0 + self.traj.n - self.traj.k0) if self.phase is not Phase.ENABLE and k0 else 0
         if self._k_stop is not None:
             end = min(end, self._k_stop)
         m = {"cycles": n, "scenario_cycles": max(0, end - k0), "stop_reason": self.stop_reason,
