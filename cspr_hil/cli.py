@@ -133,30 +133,11 @@ def _telemetry(args, cfg, log, path_poly, period_s, name, gateway, contour):
                          period_s=period_s, gateway=gateway, contour_error=contour)
 
 
-def _wait_booted(emu, timeout_s: float = 5.0) -> None:
-    """Like a lab waiting for the drives' boot-up messages after power-on."""
-    import time  # noqa: PLC0415
-
-    from sim.drive import NmtState  # noqa: PLC0415
-
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if all(s is not NmtState.BOOTING for s in emu.snapshot()["nmt"].values()):
-            return
-        time.sleep(0.005)
-    raise CsprError(f"emulated drives did not boot within {timeout_s} s")
-
-
 def cmd_run(args) -> int:
     """The gateway on a CAN bus: the built-in emulator on a virtual bus unless told otherwise."""
-    import os  # noqa: PLC0415
-    import time  # noqa: PLC0415
-
-    from drivers.canopen_cst import Cia402CstNetwork, make_bus  # noqa: PLC0415
-
-    from .buswatch import BusRecorder  # noqa: PLC0415
     from .config import BusConfig  # noqa: PLC0415
-    from .gateway import Gateway  # noqa: PLC0415
+    from .metrics import contour_errors  # noqa: PLC0415
+    from .session import private_virtual_bus, run_session  # noqa: PLC0415
 
     cfg = _load(args)
     sc = cfg.scenario(args.scenario)
@@ -167,75 +148,34 @@ def cmd_run(args) -> int:
         bus_cfg = BusConfig(interface=args.interface or cfg.bus.interface, channel=args.channel or cfg.bus.channel,
                             bitrate=args.bitrate or cfg.bus.bitrate)
     else:
-        bus_cfg = BusConfig("virtual", f"cspr-hil-{os.getpid()}", args.bitrate or cfg.bus.bitrate)
+        bus_cfg = private_virtual_bus(cfg)
     emulate = (not external) or args.emulate
-    lockstep = args.lockstep
-    if lockstep and not emulate:
-        raise ConfigError("--lockstep", "lockstep", "lockstep needs the built-in emulator (it advances the plant per SYNC); drop --interface or add --emulate")
-    # everything that can be refused is checked before a bus opens
-    gw = Gateway(cfg, sc, cc, None, lockstep=lockstep, duration_s=args.duration,
-                 realtime_options=None if lockstep else {"timer_slack_ns": 1, "freeze_gc": True})
-    opened = []
-    emu = tele = rec = None
-    try:
-        gw_bus = make_bus(bus_cfg)
-        opened.append(gw_bus)
-        if emulate:
-            from sim.emulator import DriveEmulator  # noqa: PLC0415
 
-            emu_bus = make_bus(bus_cfg)
-            opened.append(emu_bus)
-            emu = DriveEmulator(cfg, emu_bus, timing="lockstep" if lockstep else "realtime", period_s=cc.period_s)
-            emu.start()
-            _wait_booted(emu)
-        rec = BusRecorder(make_bus(bus_cfg), bus_cfg.bitrate, args.can_log)
-        net = Cia402CstNetwork(gw_bus, cfg.drives, cc.period_s)
-        gw.net = net
-        from .metrics import contour_errors  # noqa: PLC0415
-
-        tele = _telemetry(args, cfg, gw.log, gw.ref.path.polyline(1024), cc.period_s, f"run-{name}", True,
+    def factory(gw):
+        return _telemetry(args, cfg, gw.log, gw.ref.path.polyline(1024), cc.period_s, f"run-{name}", True,
                           lambda pts: contour_errors(gw.ref.path, pts))
-        gw.telemetry = tele
-        if tele is not None:
-            tele.start()
-        if not args.json:
-            print(f"cspr-hil run: {name} with {args.controller} at {1 / cc.period_s:.0f} Hz on {bus_cfg.interface}:{bus_cfg.channel}"
-                  f"{' (built-in emulator, ' + ('lockstep' if lockstep else 'real time') + ')' if emulate else ''}", file=sys.stderr)
-        bits0 = rec.mark()
-        res = gw.run()
-        bits = rec.mark()[0] - bits0[0]
-    finally:
-        for thing in (tele, emu, rec):
-            if thing is not None:
-                try:
-                    (thing.close if thing is tele else thing.stop)()
-                except Exception as e:  # noqa: BLE001
-                    print(f"cspr-hil: while stopping {type(thing).__name__}: {e}", file=sys.stderr)
-        for b in opened:
-            try:
-                b.shutdown()
-            except Exception:  # noqa: BLE001
-                pass
-    m = res.metrics
-    ctrl_time = max(m["cycles"], 1) * cc.period_s
+
+    def on_event(t, level, text):
+        if not args.json and level != "INFO":
+            print(f"[{t:8.3f} s] {level}: {text}", file=sys.stderr)
+
+    if not args.json:
+        print(f"cspr-hil run: {name} with {args.controller} at {1 / cc.period_s:.0f} Hz on {bus_cfg.interface}:{bus_cfg.channel}"
+              f"{' (built-in emulator, ' + ('lockstep' if args.lockstep else 'real time') + ')' if emulate else ''}", file=sys.stderr)
+    out = run_session(cfg, sc, cc, bus=bus_cfg, emulate=emulate, lockstep=args.lockstep, duration_s=args.duration,
+                      can_log=args.can_log, telemetry_factory=factory, on_event=on_event)
+    m = out.result.metrics
     summary = {"scenario": name, "controller": args.controller, "solver": cc.solver, "interface": bus_cfg.interface,
-               "channel": bus_cfg.channel, "lockstep": lockstep, **m,
-               "bus_load_percent": 100.0 * bits / ctrl_time / bus_cfg.bitrate}
-    if tele is not None:
-        summary["telemetry"] = tele.stats()
+               "channel": bus_cfg.channel, "lockstep": args.lockstep, **m, "bus_load_percent": out.bus_load_percent}
+    if out.telemetry is not None:
+        summary["telemetry"] = out.telemetry
     if args.can_log:
         summary["can_log"] = str(args.can_log)
-    if emu is not None and hasattr(emu, "stats"):
-        try:
-            summary["emulator"] = emu.stats() if callable(emu.stats) else dict(emu.stats)
-        except Exception:  # noqa: BLE001
-            pass
     if args.json:
         print(json.dumps(summary, default=str))
     else:
         _print_table(f"cspr-hil run: {name}", {k: v for k, v in summary.items() if not isinstance(v, (dict, list))})
-    ok = m["stop_reason"] == "scenario completed"
-    return 0 if ok else 3
+    return 0 if m["stop_reason"] == "scenario completed" else 3
 
 
 def cmd_report(args) -> int:

@@ -217,7 +217,13 @@ class ControllerConfig:
         _positive(self.weight_increment, "weight_increment")
 
     def with_period(self, period_s: float) -> "ControllerConfig":
-        return dataclasses.replace(self, period_s=period_s)
+        """The profile at another control rate, keeping the prediction horizon's *duration*
+        (Table 1: 60 x 2 ms = 0.12 s becomes 120 x 1 ms at 1 kHz; a 60-sample horizon at
+        1 kHz is too short for this load and the loop goes unstable)."""
+        if period_s == self.period_s:
+            return self
+        Np = max(self.control_horizon, int(round(self.prediction_horizon * self.period_s / period_s)))
+        return dataclasses.replace(self, period_s=period_s, prediction_horizon=Np)
 
 
 # --------------------------------------------------------------------------------------------

@@ -600,3 +600,14 @@ class Gateway:
         m["drive_counters"] = dict(getattr(self.net, "counters", {}))
         m["supervisor"] = dict(self.supervisor.counts)
         return m
+
+
+def run_lockstep_metrics(cfg: Config, scenario: ScenarioConfig, controller: ControllerConfig) -> dict:
+    """Metrics of one lockstep run through the CAN loop (for ``cspr-hil report --engine can``)."""
+    from .session import run_session  # noqa: PLC0415
+
+    out = run_session(cfg, scenario, controller, lockstep=True)
+    m = dict(out.result.metrics)
+    if m["stop_reason"] != "scenario completed":
+        raise CsprError(f"lockstep run of {scenario.name} stopped: {m['stop_reason']}")
+    return m

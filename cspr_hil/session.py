@@ -1,0 +1,125 @@
+"""Wiring of one gateway run: buses, emulator, bus recorder, drive network, gateway.
+
+``run_session`` is what ``cspr-hil run`` does; tests, the report and labs call it directly::
+
+    from cspr_hil.config import load_config
+    from cspr_hil.session import run_session
+    cfg = load_config()
+    out = run_session(cfg, cfg.scenario("line"), cfg.controller("mpc-ei"), lockstep=True)
+    print(out.result.metrics["rms_contour_error_m"])
+
+Everything that can be refused (configuration, reference) is checked before a bus opens;
+every bus, thread and file is closed on the way out, whatever happened.
+"""
+from __future__ import annotations
+
+import itertools
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+from .config import BusConfig, Config, ControllerConfig, ScenarioConfig
+from .errors import ConfigError, CsprError
+from .gateway import Gateway, GatewayResult
+
+_channels = itertools.count()
+
+
+def private_virtual_bus(cfg: Config) -> BusConfig:
+    """An in-process virtual channel of this run's own (never shared with another run)."""
+    return BusConfig("virtual", f"cspr-hil-{os.getpid()}-{next(_channels)}", cfg.bus.bitrate)
+
+
+def wait_booted(emu, timeout_s: float = 5.0) -> None:
+    """Like a lab waiting for the drives' boot-up messages after power-on."""
+    from sim.drive import NmtState  # noqa: PLC0415
+
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if all(s is not NmtState.BOOTING for s in emu.snapshot()["nmt"].values()):
+            return
+        time.sleep(0.002)
+    raise CsprError(f"emulated drives did not boot within {timeout_s} s")
+
+
+@dataclass
+class SessionOutput:
+    result: GatewayResult
+    bus: BusConfig
+    bus_load_percent: float
+    emulator_final: dict | None = None
+    emulator_stats: dict | None = None
+    telemetry: dict | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def run_session(cfg: Config, scenario: ScenarioConfig, controller: ControllerConfig, *,
+                bus: BusConfig | None = None, emulate: bool = True, lockstep: bool = False,
+                duration_s: float | None = None, can_log: str | None = None,
+                telemetry_factory: Callable | None = None, inject: Callable | None = None,
+                emulator_kwargs: dict | None = None, realtime_options: dict | None = None,
+                clock=None, on_event=None) -> SessionOutput:
+    """Run one scenario through the gateway. ``bus`` None: a private virtual channel with the
+    built-in emulator. ``inject(emulator)`` is called once the drives have booted (fault hooks)."""
+    from drivers.canopen_cst import Cia402CstNetwork, make_bus  # noqa: PLC0415
+
+    from .buswatch import BusRecorder  # noqa: PLC0415
+
+    bus_cfg = bus or private_virtual_bus(cfg)
+    if lockstep and not emulate:
+        raise ConfigError("--lockstep", "lockstep", "lockstep needs the built-in emulator (it advances the plant per SYNC)")
+    gw = Gateway(cfg, scenario, controller, None, lockstep=lockstep, duration_s=duration_s, clock=clock, on_event=on_event,
+                 realtime_options=None if lockstep else (realtime_options if realtime_options is not None else {"timer_slack_ns": 1, "freeze_gc": True}))
+    opened = []
+    emu = tele = rec = None
+    tele_stats = None
+    try:
+        gw_bus = make_bus(bus_cfg)
+        opened.append(gw_bus)
+        if emulate:
+            from sim.emulator import DriveEmulator  # noqa: PLC0415
+
+            emu_bus = make_bus(bus_cfg)
+            opened.append(emu_bus)
+            emu = DriveEmulator(cfg, emu_bus, timing="lockstep" if lockstep else "realtime", period_s=controller.period_s,
+                                **(emulator_kwargs or {}))
+            emu.start()
+            wait_booted(emu)
+            if inject is not None:
+                inject(emu)
+        rec_bus = make_bus(bus_cfg)
+        opened.append(rec_bus)
+        rec = BusRecorder(rec_bus, bus_cfg.bitrate, can_log)
+        gw.net = Cia402CstNetwork(gw_bus, cfg.drives, controller.period_s)
+        if telemetry_factory is not None:
+            tele = telemetry_factory(gw)
+            gw.telemetry = tele
+            if tele is not None:
+                tele.start()
+        bits0 = rec.mark()[0]
+        result = gw.run()
+        bits = rec.mark()[0] - bits0
+    finally:
+        if tele is not None:
+            try:
+                tele_stats = tele.close()
+            except Exception:  # noqa: BLE001
+                pass
+        final = stats = None
+        if emu is not None:
+            try:
+                final = emu.snapshot()
+                stats = emu.drive_stats()
+            except Exception:  # noqa: BLE001
+                pass
+            emu.stop()
+        if rec is not None:
+            rec.stop()
+        for b in opened:
+            try:
+                b.shutdown()
+            except Exception:  # noqa: BLE001
+                pass
+    ctrl_time = max(result.metrics["cycles"], 1) * controller.period_s
+    return SessionOutput(result, bus_cfg, 100.0 * bits / ctrl_time / bus_cfg.bitrate, final, stats, tele_stats)
