@@ -178,6 +178,22 @@ def cmd_run(args) -> int:
     return 0 if m["stop_reason"] == "scenario completed" else 3
 
 
+def cmd_emulate(args) -> int:
+    from sim.emulator import run_emulator_process  # noqa: PLC0415
+
+    cfg = _load(args)
+    kw = {"bitrate": args.bitrate} if args.bitrate else None
+    run_emulator_process(cfg, args.interface, args.channel, timing=args.timing, period_s=1.0 / args.rate if args.rate else 0.002,
+                         bus_kwargs=kw, status=lambda s: print(s, file=sys.stderr), status_interval_s=args.status_interval)
+    return 0
+
+
+def cmd_view(args) -> int:
+    from .telemetry import view_recording  # noqa: PLC0415
+
+    return view_recording(args.file)
+
+
 def cmd_report(args) -> int:
     from .offline import run_offline  # noqa: PLC0415
     from .report import DEFAULT_PROFILES, run_report  # noqa: PLC0415
@@ -237,6 +253,20 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     _telemetry_args(p)
     p.set_defaults(fn=cmd_run)
+
+    p = sub.add_parser("emulate", help="the three emulated CiA 402 drives as their own process, until Ctrl-C")
+    p.add_argument("--interface", default=None, help="python-can interface (default: bus.toml), e.g. socketcan or remote")
+    p.add_argument("--channel", default=None, help="e.g. vcan0, can0, ws://127.0.0.1:PORT/ (python-can-remote)")
+    p.add_argument("--bitrate", type=int, default=None)
+    p.add_argument("--timing", choices=("lockstep", "realtime"), default=None, help="default: emulator.toml")
+    p.add_argument("--rate", type=float, default=None, help="control rate until the gateway writes 60C2h (Hz)")
+    p.add_argument("--status-interval", type=float, default=0.0, help="print counters every this many s (0: never)")
+    p.add_argument("--config", metavar="DIR", default=None)
+    p.set_defaults(fn=cmd_emulate)
+
+    p = sub.add_parser("view", help="open a .rrd recording in the rerun viewer")
+    p.add_argument("file")
+    p.set_defaults(fn=cmd_view)
 
     p = sub.add_parser("report", help="compare controller profiles on scenarios: one markdown table, one PNG")
     p.add_argument("--profiles", default=None, help="comma-separated profiles, e.g. mpc-ei,mpc-ei+reference_preview,mpc-ei-plus (default: the paper, each improvement alone, all)")
