@@ -1,0 +1,707 @@
+"""CANopen CiA 402 drives in cyclic synchronous torque mode (6060h = 10) over python-can.
+
+Bring-up (blocking, NMT pre-operational): an own expedited SDO client (drivers.sdo) writes the
+configuration and reads every value back, configures the PDOs (layout below), reads the
+statuswords and the zero positions, then NMT start and waits for the operational heartbeats.
+
+Cyclic phase: no thread and no SDO. ``bus.recv(timeout)`` only, dispatch by COB-ID through a
+precomputed table, ``struct.unpack_from`` on the frames, pre-built ``can.Message`` objects
+packed with ``struct.pack_into``.
+
+PDO layout the gateway writes (the wire contract):
+
+    RPDO1 0x200+id type 1    6040h controlword U16, 6071h target torque I16 (per mille of 6076h)
+    RPDO2 0x300+id type 255  60FEh:01 digital outputs U32 (bit 0 = engage brake)
+    TPDO1 0x180+id type 1    6041h statusword U16, 6064h position I32 (increments), 6077h torque I16
+    TPDO2 0x280+id type 1    606Ch velocity I32 (60A9h units); disabled with velocity_source
+                             "position-difference" (speed = position difference / elapsed cycles)
+    RPDO3/4, TPDO3/4 disabled
+
+Rules (documented choices):
+- A TPDO that arrives after wait_feedback() gave up is drained at the next start_cycle() before
+  that SYNC goes out: its values are used (they are real), but it never makes a sample fresh
+  (counter ``stale_tpdo``).
+- ``late_rpdo``: write_torques() called at or after the next SYNC time (start_cycle's
+  ``next_sync_s``, default the SYNC send time + period_s): that RPDO1 acts one SYNC late.
+- Drive heartbeat lost: no heartbeat for HEARTBEAT_TIMEOUT_FACTOR x 1017h + 2 periods (the
+  network only reads the bus inside start_cycle/wait_feedback, so reception may lag a cycle).
+- Torque: drum N m -> per mille of 6076h (x gear), rounded to nearest (halves away from zero), saturated to +-6072h
+  (and INT16). A non-finite command holds the drive's previous per mille value and is a
+  ``bad-command`` fault.
+- Position plausibility: a jump larger than 2 x 6080h (plus 16 increments) over the elapsed
+  cycles is rejected (``bad-value``); so is a velocity above 2 x 6080h.
+"""
+from __future__ import annotations
+
+import math
+import struct
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import can
+import numpy as np
+
+from cspr_hil.config import BusConfig, DrivesConfig
+from cspr_hil.errors import DriveError
+
+from . import cia402 as c
+from .base import (BAD_COMMAND, BAD_FRAME, BAD_VALUE, BUS_ERROR, EMCY, FEEDBACK_LOST, FOREIGN_MASTER, HEARTBEAT_LOST,
+                   NMT_STATE, STATUSWORD_FAULT, DriveNetwork, Mode)
+from .sdo import SdoClient
+
+HEARTBEAT_TIMEOUT_FACTOR = 1.5
+PLAUSIBLE_SPEED_FACTOR = 2.0
+
+_TPDO1 = struct.Struct("<Hih")   # statusword, position actual, torque actual
+_TPDO2 = struct.Struct("<i")     # velocity actual
+_RPDO1 = struct.Struct("<Hh")    # controlword, target torque
+_RPDO2 = struct.Struct("<I")     # digital outputs
+_EMCY = struct.Struct("<HB")
+
+# dispatch kinds (table value = kind << 2 | drive index)
+_K_UNKNOWN, _K_TPDO1, _K_TPDO2, _K_EMCY, _K_HB, _K_SDO, _K_FOREIGN, _K_FOREIGN_SDO = range(8)
+
+_CONFIG, _CYCLIC, _STOPPED, _NEW = "configuring", "cyclic", "stopped", "new"
+
+_NMT_STATE_TEXT = {c.HB_BOOTUP: "boot-up (it was reset or lost power)", c.HB_STOPPED: "stopped",
+                   c.HB_PRE_OPERATIONAL: "pre-operational", c.HB_OPERATIONAL: "operational"}
+
+
+class DriveConfigMismatch(DriveError):
+    """A drive's object does not hold the value the configuration requires."""
+
+    def __init__(self, node_id: int, index: int, subindex: int, name: str, expected, actual, advice: str):
+        self.node_id, self.index, self.subindex = node_id, index, subindex
+        self.expected, self.actual = expected, actual
+        super().__init__(f"node {node_id}: 0x{index:04X}:{subindex:02X} {name} is {_fmt(actual)}, expected "
+                         f"{_fmt(expected)}: {advice}")
+
+
+def _fmt(v) -> str:
+    return f"{v} (0x{v & 0xFFFFFFFF:X})" if isinstance(v, int) else str(v)
+
+
+def _wrap32(x: int) -> int:
+    return ((x + 0x80000000) & 0xFFFFFFFF) - 0x80000000
+
+
+@dataclass(frozen=True)
+class PdoConfig:
+    """One PDO as the gateway configures it; no entries = disabled."""
+
+    name: str
+    comm_index: int
+    map_index: int
+    cob_base: int
+    transmission_type: int
+    entries: tuple[tuple[int, int, int], ...] = ()   # (index, subindex, bits)
+
+    def cob_id(self, node_id: int) -> int:
+        return self.cob_base + node_id
+
+
+def pdo_layout(cfg: DrivesConfig) -> tuple[PdoConfig, ...]:
+    """The eight PDOs of one drive in the contract's layout."""
+    velocity = ((c.OD_VELOCITY_ACTUAL, 0, 32),) if cfg.velocity_source == "pdo" else ()
+    return (
+        PdoConfig("RPDO1", c.OD_RPDO_COMM + 0, c.OD_RPDO_MAP + 0, c.COB_RPDO[0], 1,
+                  ((c.OD_CONTROLWORD, 0, 16), (c.OD_TARGET_TORQUE, 0, 16))),
+        PdoConfig("RPDO2", c.OD_RPDO_COMM + 1, c.OD_RPDO_MAP + 1, c.COB_RPDO[1], 255, ((c.OD_DIGITAL_OUTPUTS, 1, 32),)),
+        PdoConfig("RPDO3", c.OD_RPDO_COMM + 2, c.OD_RPDO_MAP + 2, c.COB_RPDO[2], 255),
+        PdoConfig("RPDO4", c.OD_RPDO_COMM + 3, c.OD_RPDO_MAP + 3, c.COB_RPDO[3], 255),
+        PdoConfig("TPDO1", c.OD_TPDO_COMM + 0, c.OD_TPDO_MAP + 0, c.COB_TPDO[0], 1,
+                  ((c.OD_STATUSWORD, 0, 16), (c.OD_POSITION_ACTUAL, 0, 32), (c.OD_TORQUE_ACTUAL, 0, 16))),
+        PdoConfig("TPDO2", c.OD_TPDO_COMM + 1, c.OD_TPDO_MAP + 1, c.COB_TPDO[1], 1, velocity),
+        PdoConfig("TPDO3", c.OD_TPDO_COMM + 2, c.OD_TPDO_MAP + 2, c.COB_TPDO[2], 255),
+        PdoConfig("TPDO4", c.OD_TPDO_COMM + 3, c.OD_TPDO_MAP + 3, c.COB_TPDO[3], 255),
+    )
+
+
+def interpolation_period(period_s: float) -> tuple[int, int]:
+    """60C2h (value UINT8, power of ten INT8) for a period: 2 ms -> (2, -3), 500 us -> (5, -4)."""
+    for exponent in range(0, -7, -1):
+        value = round(period_s / 10.0 ** exponent)
+        if 1 <= value <= 255 and abs(value * 10.0 ** exponent - period_s) <= 1e-9 * period_s:
+            return value, exponent
+    raise DriveError(f"period {period_s} s cannot be written to 60C2h (value 1..255 x 10^e s): choose a period "
+                     f"that is a whole number of 1 ms, 100 us or 10 us steps")
+
+
+def velocity_unit_code(cfg: DrivesConfig) -> int:
+    return c.SI_VELOCITY_INC_PER_S if cfg.velocity_unit == "inc/s" else c.SI_VELOCITY_RPM
+
+
+class Cia402CstNetwork(DriveNetwork):
+    """Three CiA 402 drives in CST mode on one python-can bus (see the module docstring)."""
+
+    def __init__(self, bus: can.BusABC, cfg: DrivesConfig, period_s: float,
+                 clock: Callable[[], float] = time.monotonic, *, own_bus: bool = False,
+                 send_timeout_s: float | None = None):
+        super().__init__(cfg.node_ids, period_s, clock, enable_timeout_cycles=cfg.enable_timeout_cycles)
+        self.bus = bus
+        self.cfg = cfg
+        self._own_bus = own_bus
+        self._phase = _NEW
+        self.send_timeout_s = period_s / 10 if send_timeout_s is None else float(send_timeout_s)
+        self.layout = pdo_layout(cfg)
+        self.interpolation = interpolation_period(period_s)
+        self.velocity_from_pdo = cfg.velocity_source == "pdo"
+        self.counters.update(dict.fromkeys(("stale_tpdo", "duplicate_tpdo", "unexpected_sdo", "foreign_frames",
+                                            "foreign_sdo", "sdo_transfers"), 0))
+        # unit conversions (the only place drive units exist, with the emulator)
+        self.rad_per_count = 2.0 * math.pi / cfg.encoder_increments_per_rev / cfg.gear_ratio
+        self.rad_s_per_velocity_unit = (self.rad_per_count if cfg.velocity_unit == "inc/s"
+                                        else 2.0 * math.pi / 60.0 / cfg.gear_ratio)
+        self.Nm_per_permille = cfg.rated_torque_Nm * cfg.gear_ratio / 1000.0
+        self.permille_per_Nm = 1.0 / self.Nm_per_permille
+        self.max_permille = min(cfg.max_torque_permille, 32767)
+        max_counts_s = cfg.max_motor_speed_rpm / 60.0 * cfg.encoder_increments_per_rev
+        self._jump_counts_per_cycle = PLAUSIBLE_SPEED_FACTOR * max_counts_s * self.period_s
+        self._max_speed_rad_s = PLAUSIBLE_SPEED_FACTOR * cfg.max_motor_speed_rpm * 2.0 * math.pi / 60.0 / cfg.gear_ratio
+        self.hb_timeout_s = HEARTBEAT_TIMEOUT_FACTOR * cfg.heartbeat_producer_ms / 1000.0 + 2.0 * self.period_s
+        self._gw_hb_period_s = cfg.gateway_heartbeat_ms / 1000.0
+        # per-drive cyclic state
+        self.zero_counts = [0, 0, 0]
+        self._pos_last = [0, 0, 0]
+        self._pos_cycle = [-1, -1, -1]
+        self._last_pm = [0, 0, 0]
+        self._last_emcy = [0, 0, 0]
+        self._got = [0, 0, 0]                      # bit 0 TPDO1, bit 1 TPDO2 of this cycle
+        self._need = 3 if self.velocity_from_pdo else 1
+        self._n_fresh = 0
+        self._missed = [0, 0, 0]
+        self._missing_counted = False
+        self._hb_last_s = [0.0, 0.0, 0.0]
+        self._hb_state = [-1, -1, -1]
+        self._hb_lost = [False, False, False]
+        self._hb_reported = [c.HB_OPERATIONAL] * 3
+        self._gw_hb_due_s = -math.inf
+        self._next_sync_s = math.inf
+        self._rpdo_cycle = -1
+        self.brakes_engaged = True
+        self.bring_up_s = math.nan
+        # pre-built frames
+        self._sync_msg = can.Message(arbitration_id=c.COB_SYNC, data=bytearray(), is_extended_id=False)
+        self._gw_hb_msg = can.Message(arbitration_id=c.COB_HEARTBEAT + cfg.gateway_node_id,
+                                      data=bytearray([c.HB_OPERATIONAL]), is_extended_id=False)
+        self._rpdo1 = [can.Message(arbitration_id=c.COB_RPDO[0] + n, data=bytearray(4), is_extended_id=False)
+                       for n in self.node_ids]
+        self._rpdo2 = [can.Message(arbitration_id=c.COB_RPDO[1] + n, data=bytearray(4), is_extended_id=False)
+                       for n in self.node_ids]
+        # dispatch table over the 11-bit identifiers
+        table = [_K_UNKNOWN << 2] * 0x800
+        for i, n in enumerate(self.node_ids):
+            table[c.COB_TPDO[0] + n] = _K_TPDO1 << 2 | i
+            if self.velocity_from_pdo:
+                table[c.COB_TPDO[1] + n] = _K_TPDO2 << 2 | i
+            table[c.COB_EMCY + n] = _K_EMCY << 2 | i
+            table[c.COB_HEARTBEAT + n] = _K_HB << 2 | i
+            table[c.COB_SDO_TX + n] = _K_SDO << 2 | i
+            table[c.COB_SDO_RX + n] = _K_FOREIGN_SDO << 2 | i
+            for base in c.COB_RPDO:
+                table[base + n] = _K_FOREIGN << 2 | i
+        for cob in (c.COB_NMT, c.COB_SYNC, c.COB_HEARTBEAT + cfg.gateway_node_id):
+            table[cob] = _K_FOREIGN << 2
+        self._dispatch = table
+
+    # ---------------------------------------------------------------------------------------
+    # bring-up
+    # ---------------------------------------------------------------------------------------
+    def bring_up(self) -> None:
+        """Configure the three drives over SDO (pre-operational), verify, NMT start. Blocking."""
+        if self._phase == _STOPPED:
+            raise DriveError("bring_up() on a stopped network: open a new one (its bus may be closed)")
+        t0 = self.clock()
+        self._phase = _CONFIG
+        self._drain(stale=True)
+        sdo = SdoClient(self.bus, timeout_s=self.cfg.sdo_timeout_s, clock=self.clock,
+                        on_frame=lambda m: self._safe_handle(m, self.clock(), True),
+                        send_timeout_s=max(self.send_timeout_s, 0.01))
+        for n in self.node_ids:
+            self._nmt(c.NMT_PRE_OPERATIONAL, n, must=True)
+        statuswords = []
+        for i, n in enumerate(self.node_ids):
+            self._configure_node(sdo, n)
+        for i, n in enumerate(self.node_ids):
+            sw = sdo.read(n, c.OD_STATUSWORD, 0, "H", "statusword")
+            self.zero_counts[i] = sdo.read(n, c.OD_POSITION_ACTUAL, 0, "i", "position actual")
+            statuswords.append(sw)
+            if sw & c.SW_FAULT:
+                code = sdo.read(n, c.OD_ERROR_CODE, 0, "H", "error code")
+                self._last_emcy[i] = code
+                self._report(n, STATUSWORD_FAULT, code,
+                             f"node {n}: in fault at bring-up (statusword 0x{sw:04X}, 603Fh 0x{code:04X} "
+                             f"{c.emcy_text(code)}): step_enable() will fault-reset it; fix the cause first")
+        self.counters["sdo_transfers"] += sdo.transfers
+        self._reset_power_tracking(statuswords)
+        self._reset_samples()
+        t_start = self.clock()
+        for n in self.node_ids:
+            self._nmt(c.NMT_START, n, must=True)
+        self._wait_operational(t_start)
+        self.brakes_engaged = True   # 60FEh:01 = 1 written above
+        self._phase = _CYCLIC
+        self.bring_up_s = self.clock() - t0
+
+    def _configure_node(self, sdo: SdoClient, n: int) -> None:
+        cfg = self.cfg
+        # identity and the units the gateway converts with (read, compared)
+        self._check(sdo, n, c.OD_DEVICE_TYPE, 0, "I", "device type", c.DEVICE_TYPE_CIA402_SERVO,
+                    "it is not a CiA 402 servo drive: check the node id")
+        modes = sdo.read(n, c.OD_SUPPORTED_DRIVE_MODES, 0, "I", "supported drive modes")
+        if not modes & c.SUPPORTED_MODE_CST_BIT:
+            raise DriveConfigMismatch(n, c.OD_SUPPORTED_DRIVE_MODES, 0, "supported drive modes",
+                                      "bit 0x200 (CST)", f"0x{modes:08X}", "the drive does not support cyclic "
+                                      "synchronous torque mode; this gateway needs it")
+        self._check(sdo, n, c.OD_MOTOR_RATED_TORQUE, 0, "I", "motor rated torque", cfg.rated_torque,
+                    f"set drives.toml rated_torque (unit {cfg.rated_torque_unit}) to the drive's value or fix the drive")
+        inc = sdo.read(n, c.OD_POSITION_ENCODER_RESOLUTION, 1, "I", "encoder increments")
+        revs = sdo.read(n, c.OD_POSITION_ENCODER_RESOLUTION, 2, "I", "motor revolutions")
+        if revs == 0 or inc != cfg.encoder_increments_per_rev * revs:
+            raise DriveConfigMismatch(n, c.OD_POSITION_ENCODER_RESOLUTION, 1, "position encoder resolution",
+                                      f"{cfg.encoder_increments_per_rev} increments / 1 rev", f"{inc} / {revs}",
+                                      "set drives.toml encoder_increments_per_rev to the drive's 608Fh:01/02")
+        motor = sdo.read(n, c.OD_GEAR_RATIO, 1, "I", "gear motor revolutions")
+        shaft = sdo.read(n, c.OD_GEAR_RATIO, 2, "I", "gear shaft revolutions")
+        if shaft == 0 or abs(motor / shaft - cfg.gear_ratio) > 1e-9 * cfg.gear_ratio:
+            raise DriveConfigMismatch(n, c.OD_GEAR_RATIO, 1, "gear ratio", f"{cfg.gear_ratio} (motor/shaft)",
+                                      f"{motor} / {shaft}", "set drives.toml gear_ratio to the drive's 6091h:01/02")
+        self._check(sdo, n, c.OD_SI_UNIT_VELOCITY, 0, "I", "SI unit velocity", velocity_unit_code(cfg),
+                    f"set drives.toml velocity_unit to the drive's 60A9h (0x{c.SI_VELOCITY_INC_PER_S:08X} = inc/s, "
+                    f"0x{c.SI_VELOCITY_RPM:08X} = rpm)")
+        # written, read back
+        w = self._write_verify
+        w(sdo, n, c.OD_MODES_OF_OPERATION, 0, "b", c.MODE_CST, "modes of operation")
+        self._wait_mode_display(sdo, n)
+        w(sdo, n, c.OD_PRODUCER_HEARTBEAT, 0, "H", cfg.heartbeat_producer_ms, "producer heartbeat time")
+        w(sdo, n, c.OD_CONSUMER_HEARTBEAT, 1, "I", cfg.gateway_node_id << 16 | cfg.heartbeat_consumer_ms,
+          "consumer heartbeat time")
+        w(sdo, n, c.OD_ABORT_CONNECTION, 0, "h", cfg.abort_connection_option, "abort connection option")
+        w(sdo, n, c.OD_QUICK_STOP_OPTION, 0, "h", cfg.quick_stop_option, "quick stop option")
+        w(sdo, n, c.OD_MAX_TORQUE, 0, "H", cfg.max_torque_permille, "max torque")
+        w(sdo, n, c.OD_MAX_MOTOR_SPEED, 0, "I", cfg.max_motor_speed_rpm, "max motor speed")
+        w(sdo, n, c.OD_TORQUE_SLOPE, 0, "I", cfg.torque_slope_permille_per_s, "torque slope")
+        w(sdo, n, c.OD_POLARITY, 0, "B", cfg.polarity, "polarity")
+        w(sdo, n, c.OD_INTERPOLATION_TIME_PERIOD, 1, "B", self.interpolation[0], "interpolation period value")
+        w(sdo, n, c.OD_INTERPOLATION_TIME_PERIOD, 2, "b", self.interpolation[1], "interpolation period index")
+        w(sdo, n, c.OD_COMM_CYCLE_PERIOD, 0, "I", round(self.period_s * 1e6), "communication cycle period")
+        w(sdo, n, c.OD_DIGITAL_OUTPUTS, 1, "I", c.DO_SET_BRAKE, "digital outputs (brake engaged)")
+        # PDOs: disable, (type,) clear, map, count, enable
+        for p in self.layout:
+            cob = p.cob_id(n)
+            w(sdo, n, p.comm_index, 1, "I", c.COB_ID_INVALID | cob, f"{p.name} COB-ID (disabled)", mask=~c.COB_ID_NO_RTR)
+            if not p.entries:
+                continue
+            w(sdo, n, p.comm_index, 2, "B", p.transmission_type, f"{p.name} transmission type")
+            w(sdo, n, p.map_index, 0, "B", 0, f"{p.name} number of mapped objects")
+            for k, (index, sub, bits) in enumerate(p.entries, start=1):
+                w(sdo, n, p.map_index, k, "I", c.pdo_map_entry(index, sub, bits),
+                  f"{p.name} mapping entry {k}")
+            w(sdo, n, p.map_index, 0, "B", len(p.entries), f"{p.name} number of mapped objects")
+            w(sdo, n, p.comm_index, 1, "I", cob, f"{p.name} COB-ID (enabled)", mask=~c.COB_ID_NO_RTR)
+
+    def _check(self, sdo, n, index, sub, fmt, name, expected, advice):
+        got = sdo.read(n, index, sub, fmt, name)
+        if got != expected:
+            raise DriveConfigMismatch(n, index, sub, name, expected, got, advice)
+
+    def _write_verify(self, sdo, n, index, sub, fmt, value, name, mask=-1):
+        sdo.write(n, index, sub, fmt, value, name)
+        got = sdo.read(n, index, sub, fmt, name)
+        if got & mask != value & mask:
+            raise DriveConfigMismatch(n, index, sub, name + " (read back)", value, got,
+                                      "the drive did not keep the written value (clamped or refused): check its "
+                                      "limits in the EDS/manual and drives.toml")
+
+    def _wait_mode_display(self, sdo, n):
+        deadline = self.clock() + self.cfg.sdo_timeout_s
+        while True:
+            mode = sdo.read(n, c.OD_MODES_OF_OPERATION_DISPLAY, 0, "b", "modes of operation display")
+            if mode == c.MODE_CST:
+                return
+            if self.clock() >= deadline:
+                raise DriveConfigMismatch(n, c.OD_MODES_OF_OPERATION_DISPLAY, 0, "modes of operation display",
+                                          c.MODE_CST, mode, "the drive did not switch to cyclic synchronous "
+                                          "torque mode after 6060h = 10")
+
+    def _wait_operational(self, t_start: float) -> None:
+        wait_s = max(3 * self.cfg.heartbeat_producer_ms / 1000.0, self.cfg.sdo_timeout_s)
+        deadline = t_start + wait_s
+        while True:
+            missing = [n for i, n in enumerate(self.node_ids)
+                       if not (self._hb_state[i] == c.HB_OPERATIONAL and self._hb_last_s[i] >= t_start)]
+            if not missing:
+                return
+            remaining = deadline - self.clock()
+            if remaining <= 0:
+                states = ", ".join(f"node {n}: " + _NMT_STATE_TEXT.get(self._hb_state[self.node_ids.index(n)], "none")
+                                   for n in missing)
+                raise DriveError(f"no operational heartbeat within {wait_s * 1e3:.0f} ms after NMT start ({states}): "
+                                 f"check 1017h and that the drive accepts NMT start")
+            msg = self._recv(remaining)
+            if msg is not None:
+                self._safe_handle(msg, self.clock(), True)
+
+    def _reset_samples(self) -> None:
+        for i in range(3):
+            self._pos_last[i] = self.zero_counts[i]
+            self._pos_cycle[i] = -1
+            self._got[i] = 0
+            self._missed[i] = 0
+            self._last_pm[i] = 0
+            self._hb_lost[i] = False
+            self._hb_reported[i] = c.HB_OPERATIONAL
+        self.angle_rad[:] = 0.0
+        self.speed_rad_s[:] = 0.0
+        self.torque_actual_Nm[:] = 0.0
+        self.received_s[:] = np.nan
+        self.fresh[:] = False
+        self._n_fresh = 0
+        self._gw_hb_due_s = -math.inf
+        self._next_sync_s = math.inf
+        self._rpdo_cycle = -1
+
+    # ---------------------------------------------------------------------------------------
+    # cyclic phase
+    # ---------------------------------------------------------------------------------------
+    def start_cycle(self, next_sync_s: float | None = None) -> None:
+        if self._phase != _CYCLIC:
+            if self._phase == _STOPPED:
+                return
+            raise DriveError("start_cycle() before bring_up(): configure the drives first")
+        self._drain(stale=True)          # anything still queued belongs to an earlier SYNC
+        self._begin_cycle()
+        got = self._got
+        got[0] = got[1] = got[2] = 0
+        self._n_fresh = 0
+        self._missing_counted = False
+        now = self.clock()
+        self._send(self._sync_msg, 0)
+        self._next_sync_s = now + self.period_s if next_sync_s is None else next_sync_s
+        if now >= self._gw_hb_due_s:
+            self._send(self._gw_hb_msg, 0)
+            due = self._gw_hb_due_s + self._gw_hb_period_s
+            self._gw_hb_due_s = due if due > now else now + self._gw_hb_period_s
+        for i in range(3):
+            if not self._hb_lost[i] and now - self._hb_last_s[i] > self.hb_timeout_s:
+                self._hb_lost[i] = True
+                self.counters["heartbeat_lost"] += 1
+                n = self.node_ids[i]
+                self._report(n, HEARTBEAT_LOST, 0,
+                             f"node {n}: no heartbeat for {(now - self._hb_last_s[i]) * 1e3:.0f} ms (1017h = "
+                             f"{self.cfg.heartbeat_producer_ms} ms): the drive is off the bus, reset or lost power; "
+                             f"stop and check its supply and cable", now)
+
+    def wait_feedback(self, deadline_s: float) -> bool:
+        if self._n_fresh == 3:
+            return True
+        if self._phase != _CYCLIC:
+            return False
+        clock, recv, handle = self.clock, self._recv, self._safe_handle
+        while True:
+            remaining = deadline_s - clock()
+            msg = recv(remaining if remaining > 0.0 else 0.0)
+            if msg is None:
+                if remaining <= 0.0:
+                    break
+                continue
+            handle(msg, clock(), False)
+            if self._n_fresh == 3:
+                return True
+        if not self._missing_counted:
+            self._missing_counted = True
+            for i in range(3):
+                if not self.fresh[i]:
+                    self.counters["feedback_missing"] += 1
+                    self._missed[i] += 1
+                    if self._missed[i] == self.cfg.max_missed_feedback:
+                        n = self.node_ids[i]
+                        self._report(n, FEEDBACK_LOST, self._missed[i],
+                                     f"node {n}: no feedback (TPDO) for {self._missed[i]} consecutive cycles: "
+                                     f"the drive stopped answering SYNC or the bus is overloaded")
+        return False
+
+    def write_torques(self, torque_Nm: np.ndarray) -> None:
+        if self._phase != _CYCLIC:
+            return
+        now = self.clock()
+        if now >= self._next_sync_s:
+            self.counters["late_rpdo"] += 1
+        if self._rpdo_cycle == self.cycle:
+            self.counters["rpdo_rewrites"] += 1
+        self._rpdo_cycle = self.cycle
+        k, top = self.permille_per_Nm, self.max_permille
+        for i in range(3):
+            t = float(torque_Nm[i])
+            if t - t != 0.0:            # nan or inf
+                self.counters["nonfinite_torque"] += 1
+                pm = self._last_pm[i]
+                n = self.node_ids[i]
+                self._report(n, BAD_COMMAND, 0, f"node {n}: non-finite torque command {t}: held the previous "
+                             f"{pm} per mille; the controller diverged, stop", now)
+            else:
+                x = t * k
+                if x > top:
+                    pm = top
+                    self.counters["torque_saturated"] += 1
+                elif x < -top:
+                    pm = -top
+                    self.counters["torque_saturated"] += 1
+                elif x >= 0.0:
+                    pm = math.floor(x + 0.5)    # nearest, halves away from zero
+                else:
+                    pm = -math.floor(0.5 - x)
+            self._last_pm[i] = pm
+            msg = self._rpdo1[i]
+            _RPDO1.pack_into(msg.data, 0, self.controlwords[i], pm)
+            self._send(msg, self.node_ids[i])
+
+    def set_brakes(self, engaged: bool) -> None:
+        value = c.DO_SET_BRAKE if engaged else 0
+        for i in range(3):
+            msg = self._rpdo2[i]
+            _RPDO2.pack_into(msg.data, 0, value)
+            self._send(msg, self.node_ids[i])
+        self.brakes_engaged = bool(engaged)
+
+    def begin_disable(self) -> None:
+        super().begin_disable()
+        if self._phase == _CYCLIC:
+            self.set_brakes(True)
+
+    def stop(self) -> None:
+        """Brakes on, controlword disable voltage with zero torque (+ SYNC so it takes effect),
+        NMT pre-operational, then close the bus if this network opened it. Never raises."""
+        if self._phase == _STOPPED:
+            return
+        try:
+            if self._phase == _CYCLIC:
+                for i in range(3):
+                    _RPDO2.pack_into(self._rpdo2[i].data, 0, c.DO_SET_BRAKE)
+                    self._send(self._rpdo2[i], self.node_ids[i])
+                for i in range(3):
+                    self.controlwords[i] = c.Command.DISABLE_VOLTAGE.word
+                    _RPDO1.pack_into(self._rpdo1[i].data, 0, c.Command.DISABLE_VOLTAGE.word, 0)
+                    self._send(self._rpdo1[i], self.node_ids[i])
+                self._send(self._sync_msg, 0)
+            if self._phase in (_CYCLIC, _CONFIG):
+                for n in self.node_ids:
+                    self._nmt(c.NMT_PRE_OPERATIONAL, n)
+        except Exception:  # noqa: BLE001 - stop() must never raise
+            pass
+        self._phase = _STOPPED
+        self.mode = Mode.DISABLING
+        if self._own_bus:
+            try:
+                self.bus.shutdown()
+            except Exception:  # noqa: BLE001
+                pass
+
+    # ---------------------------------------------------------------------------------------
+    # frames
+    # ---------------------------------------------------------------------------------------
+    def _send(self, msg: can.Message, node_id: int) -> bool:
+        try:
+            self.bus.send(msg, self.send_timeout_s)
+            return True
+        except (can.CanError, OSError, ValueError) as e:
+            self.counters["send_errors"] += 1
+            self._report(node_id, BUS_ERROR, msg.arbitration_id,
+                         f"sending 0x{msg.arbitration_id:03X} failed ({e}): check the CAN interface (up, "
+                         f"cabled, terminated, bitrate) and the transmit queue length")
+            return False
+
+    def _nmt(self, command: int, node_id: int, must: bool = False) -> None:
+        msg = can.Message(arbitration_id=c.COB_NMT, data=bytearray((command, node_id)), is_extended_id=False)
+        if not self._send(msg, node_id) and must:
+            raise DriveError(f"node {node_id}: could not send NMT command 0x{command:02X}: the CAN interface "
+                             f"refuses frames; check it is up and connected")
+
+    def _recv(self, timeout: float):
+        try:
+            return self.bus.recv(timeout)
+        except (can.CanError, OSError, ValueError) as e:
+            self._report(0, BUS_ERROR, 0, f"receiving failed ({e}): check the CAN interface")
+            return None
+
+    def _drain(self, stale: bool) -> None:
+        recv, handle, clock = self._recv, self._safe_handle, self.clock
+        for _ in range(10000):          # bounded: a flooded bus cannot hold the cycle forever
+            msg = recv(0.0)
+            if msg is None:
+                return
+            handle(msg, clock(), stale)
+
+    def _safe_handle(self, msg: can.Message, now: float, stale: bool) -> None:
+        try:
+            self._handle(msg, now, stale)
+        except Exception as e:  # noqa: BLE001 - garbage must never crash the cycle
+            self.counters["bad_frames"] += 1
+            self._report(0, BAD_FRAME, getattr(msg, "arbitration_id", 0),
+                         f"frame {msg!r} could not be decoded ({e}); ignored", now)
+
+    def _handle(self, msg: can.Message, now: float, stale: bool) -> None:
+        if msg.is_error_frame:
+            self.counters["bus_error_frames"] += 1
+            self._report(0, BUS_ERROR, 0, "CAN error frame received: check wiring, termination and bitrate", now)
+            return
+        aid = msg.arbitration_id
+        if msg.is_extended_id or aid >= 0x800:
+            self.counters["unknown_cob_ids"] += 1
+            return
+        code = self._dispatch[aid]
+        kind, i = code >> 2, code & 3
+        if kind == _K_TPDO1:
+            if self._phase == _CYCLIC:
+                self._on_tpdo1(i, msg, now, stale)
+            else:
+                self.counters["stale_tpdo"] += 1
+        elif kind == _K_TPDO2:
+            if self._phase == _CYCLIC:
+                self._on_tpdo2(i, msg, now, stale)
+            else:
+                self.counters["stale_tpdo"] += 1
+        elif kind == _K_HB:
+            self._on_heartbeat(i, msg, now)
+        elif kind == _K_EMCY:
+            self._on_emcy(i, msg, now)
+        elif kind == _K_SDO:
+            self.counters["unexpected_sdo"] += 1
+        elif kind == _K_FOREIGN:
+            self.counters["foreign_frames"] += 1
+            self._report(0, FOREIGN_MASTER, aid, f"another node sends 0x{aid:03X} (SYNC, NMT, the drives' RPDOs or "
+                         f"the gateway's heartbeat id): a second master is on the bus; remove it", now)
+        elif kind == _K_FOREIGN_SDO:
+            self.counters["foreign_sdo"] += 1
+        else:
+            self.counters["unknown_cob_ids"] += 1
+
+    def _bad_frame(self, i: int, msg: can.Message, what: str, now: float) -> None:
+        self.counters["bad_frames"] += 1
+        n = self.node_ids[i]
+        self._report(n, BAD_FRAME, msg.arbitration_id,
+                     f"node {n}: {what} 0x{msg.arbitration_id:03X} with DLC {msg.dlc}"
+                     f"{' (remote frame)' if msg.is_remote_frame else ''} ignored: check the drive's PDO "
+                     f"configuration / another device using this COB-ID", now)
+
+    def _accept(self, i: int, bit: int, stale: bool) -> None:
+        if stale:
+            self.counters["stale_tpdo"] += 1
+            return
+        got = self._got[i]
+        if got & bit:
+            self.counters["duplicate_tpdo"] += 1
+        got |= bit
+        self._got[i] = got
+        if got == self._need and not self.fresh[i]:
+            self.fresh[i] = True
+            self._n_fresh += 1
+            self._missed[i] = 0
+
+    def _on_tpdo1(self, i: int, msg: can.Message, now: float, stale: bool) -> None:
+        data = msg.data
+        if len(data) != 8 or msg.is_remote_frame:
+            self._bad_frame(i, msg, "TPDO1 (expected 8 bytes: 6041h, 6064h, 6077h)", now)
+            return
+        sw, pos, tq = _TPDO1.unpack_from(data)
+        self._on_statusword(i, sw, now, self._last_emcy[i])
+        dc = self.cycle - self._pos_cycle[i]
+        delta = _wrap32(pos - self._pos_last[i])
+        if self._pos_cycle[i] >= 0 and abs(delta) > self._jump_counts_per_cycle * (dc if dc > 0 else 1) + 16:
+            self.counters["bad_values"] += 1
+            n = self.node_ids[i]
+            self._report(n, BAD_VALUE, 0x6064, f"node {n}: position jumped by {delta} increments in {dc} cycle(s), "
+                         f"more than twice 6080h allows: sample rejected; check the encoder (EMCY 0x7305?)", now)
+            return
+        self.angle_rad[i] = _wrap32(pos - self.zero_counts[i]) * self.rad_per_count
+        if not self.velocity_from_pdo and dc > 0 and self._pos_cycle[i] >= 0:
+            self.speed_rad_s[i] = delta * self.rad_per_count / (dc * self.period_s)
+        self._pos_last[i] = pos
+        self._pos_cycle[i] = self.cycle
+        self.torque_actual_Nm[i] = tq * self.Nm_per_permille
+        self.received_s[i] = now
+        self._accept(i, 1, stale)
+
+    def _on_tpdo2(self, i: int, msg: can.Message, now: float, stale: bool) -> None:
+        data = msg.data
+        if len(data) != 4 or msg.is_remote_frame:
+            self._bad_frame(i, msg, "TPDO2 (expected 4 bytes: 606Ch)", now)
+            return
+        v = _TPDO2.unpack_from(data)[0] * self.rad_s_per_velocity_unit
+        if abs(v) > self._max_speed_rad_s:
+            self.counters["bad_values"] += 1
+            n = self.node_ids[i]
+            self._report(n, BAD_VALUE, 0x606C, f"node {n}: velocity {v:.1f} rad/s exceeds twice 6080h: sample "
+                         f"rejected; check 60A9h against drives.toml velocity_unit", now)
+            return
+        self.speed_rad_s[i] = v
+        self._accept(i, 2, stale)
+
+    def _on_heartbeat(self, i: int, msg: can.Message, now: float) -> None:
+        data = msg.data
+        if len(data) != 1 or msg.is_remote_frame:
+            self._bad_frame(i, msg, "heartbeat", now)
+            return
+        st = data[0] & 0x7F
+        self._hb_last_s[i] = now
+        self._hb_state[i] = st
+        self._hb_lost[i] = False
+        if self._phase != _CYCLIC:
+            return
+        if st == c.HB_OPERATIONAL:
+            self._hb_reported[i] = st
+        elif st != self._hb_reported[i]:
+            self._hb_reported[i] = st
+            n = self.node_ids[i]
+            self._report(n, NMT_STATE, st, f"node {n}: heartbeat reports NMT {_NMT_STATE_TEXT.get(st, hex(st))}, "
+                         f"not operational: its PDOs stopped; stop and bring the network up again", now)
+
+    def _on_emcy(self, i: int, msg: can.Message, now: float) -> None:
+        data = msg.data
+        n = self.node_ids[i]
+        if len(data) < 2 or msg.is_remote_frame:
+            self._bad_frame(i, msg, "EMCY", now)
+            return
+        if len(data) != 8:
+            self.counters["bad_frames"] += 1   # decoded anyway: an emergency must not be lost
+        code = data[0] | data[1] << 8
+        reg = data[2] if len(data) > 2 else 0
+        if code == c.EMCY_ERROR_RESET:
+            self.counters["emcy_reset"] += 1
+            self._last_emcy[i] = 0
+            return
+        self.counters["emcy"] += 1
+        self._last_emcy[i] = code
+        if code == c.EMCY_HEARTBEAT_LOSS:
+            advice = "the drive lost the gateway's heartbeat (1016h): the loop stalled or its frames do not arrive"
+        elif code >> 8 == 0x81:
+            advice = "CAN communication trouble: check bus load, termination and cabling"
+        else:
+            advice = "stop and check the drive and motor"
+        self._report(n, EMCY, code, f"node {n}: EMCY 0x{code:04X} {c.emcy_text(code)} (error register 0x{reg:02X}, "
+                     f"vendor bytes {bytes(data[3:8]).hex(' ') or '-'}): {advice}", now)
+
+
+# -------------------------------------------------------------------------------------------
+# construction from configuration
+# -------------------------------------------------------------------------------------------
+def make_bus(bus_cfg: BusConfig, **kwargs) -> can.BusABC:
+    """Open the python-can bus named by BusConfig (interface, channel, bitrate)."""
+    try:
+        return can.Bus(interface=bus_cfg.interface, channel=bus_cfg.channel, bitrate=bus_cfg.bitrate, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as e:
+        raise DriveError(f"cannot open CAN interface {bus_cfg.interface!r} channel {bus_cfg.channel!r}: {e}; on "
+                         f"SocketCAN bring it up first (ip link set {bus_cfg.channel} up type can bitrate "
+                         f"{bus_cfg.bitrate})") from e
+
+
+def open_network(bus_cfg: BusConfig, drives_cfg: DrivesConfig, period_s: float,
+                 clock: Callable[[], float] = time.monotonic) -> Cia402CstNetwork:
+    """A Cia402CstNetwork on a bus it opens (and closes in stop()); call bring_up() next."""
+    bus = make_bus(bus_cfg)
+    try:
+        return Cia402CstNetwork(bus, drives_cfg, period_s, clock, own_bus=True)
+    except BaseException:
+        bus.shutdown()
+        raise

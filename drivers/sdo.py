@@ -1,0 +1,174 @@
+"""Minimal expedited SDO client (CiA 301) for the configuration phase, on a plain python-can bus.
+
+It reads the bus itself with ``bus.recv(timeout)`` (no thread, no Notifier), so the same bus
+can be read by the cyclic loop afterwards. Only expedited transfers (<= 4 bytes) exist here:
+every object the gateway configures fits. One request outstanding at a time; frames that are
+not the awaited answer are handed to ``on_frame`` (heartbeats, EMCY during bring-up).
+Never use it in the cyclic phase.
+"""
+from __future__ import annotations
+
+import struct
+import time
+from typing import Callable
+
+import can
+from canopen.sdo.exceptions import SdoAbortedError  # abort-code texts (CiA 301 table)
+
+from cspr_hil.errors import DriveError
+
+from .cia402 import COB_SDO_RX, COB_SDO_TX
+
+# Command bytes (CiA 301 7.2.4.3)
+SDO_DOWNLOAD_1 = 0x2F   # initiate download, expedited, size indicated, 1 byte
+SDO_DOWNLOAD_2 = 0x2B
+SDO_DOWNLOAD_3 = 0x27
+SDO_DOWNLOAD_4 = 0x23
+SDO_DOWNLOAD_OK = 0x60  # initiate download response
+SDO_UPLOAD = 0x40       # initiate upload request
+SDO_ABORT = 0x80
+SDO_ABORT_TIMEOUT = 0x05040000
+SDO_ABORT_BAD_COMMAND = 0x05040001
+
+_DOWNLOAD_CMD = {1: SDO_DOWNLOAD_1, 2: SDO_DOWNLOAD_2, 3: SDO_DOWNLOAD_3, 4: SDO_DOWNLOAD_4}
+_HEAD = struct.Struct("<BHB")
+_ABORT = struct.Struct("<BHBI")
+
+# CANopen data types by struct code
+TYPE_NAME = {"B": "UINT8", "b": "INT8", "H": "UINT16", "h": "INT16", "I": "UINT32", "i": "INT32"}
+
+
+def abort_text(code: int) -> str:
+    return SdoAbortedError.CODES.get(code, "unknown abort code")
+
+
+class SdoAbort(DriveError):
+    """The drive aborted an SDO transfer; ``code`` is the CiA 301 abort code."""
+
+    def __init__(self, node_id: int, index: int, subindex: int, code: int, name: str = "", action: str = ""):
+        self.node_id, self.index, self.subindex, self.code = node_id, index, subindex, code
+        what = f"0x{index:04X}:{subindex:02X}" + (f" ({name})" if name else "")
+        super().__init__(f"node {node_id}: SDO {action or 'transfer'} of {what} aborted with 0x{code:08X} "
+                         f"({abort_text(code)}): check the object exists in the drive and the value suits it")
+
+
+class SdoTimeout(DriveError):
+    """No SDO answer within the timeout."""
+
+    def __init__(self, node_id: int, index: int, subindex: int, timeout_s: float, name: str = ""):
+        self.node_id, self.index, self.subindex = node_id, index, subindex
+        what = f"0x{index:04X}:{subindex:02X}" + (f" ({name})" if name else "")
+        super().__init__(f"node {node_id}: no SDO answer for {what} within {timeout_s * 1e3:.0f} ms: check the drive is "
+                         f"powered and in NMT pre-operational, its node id, the bitrate and the bus termination")
+
+
+class SdoClient:
+    """Blocking expedited SDO client. ``clock`` must be the caller's monotonic clock in seconds."""
+
+    def __init__(self, bus: can.BusABC, *, timeout_s: float = 0.3, clock: Callable[[], float] = time.monotonic,
+                 on_frame: Callable[[can.Message], None] | None = None, send_timeout_s: float = 0.05):
+        self.bus = bus
+        self.timeout_s = float(timeout_s)
+        self.clock = clock
+        self.on_frame = on_frame
+        self.send_timeout_s = send_timeout_s
+        self.stale_responses = 0   # answers that did not match the outstanding request (ignored)
+        self.transfers = 0
+
+    # -- raw transfers ----------------------------------------------------------------------
+    def download(self, node_id: int, index: int, subindex: int, data: bytes, name: str = "") -> None:
+        """Write 1..4 bytes to ``index:subindex`` (expedited, size indicated)."""
+        n = len(data)
+        if n not in _DOWNLOAD_CMD:
+            raise ValueError(f"expedited download takes 1..4 bytes, got {n}")
+        payload = bytearray(8)
+        _HEAD.pack_into(payload, 0, _DOWNLOAD_CMD[n], index, subindex)
+        payload[4:4 + n] = data
+        resp = self._transfer(node_id, index, subindex, payload, name, "download")
+        if resp[0] != SDO_DOWNLOAD_OK:
+            self._abort(node_id, index, subindex, SDO_ABORT_BAD_COMMAND)
+            raise DriveError(f"node {node_id}: unexpected SDO answer 0x{resp[0]:02X} to the download of "
+                             f"0x{index:04X}:{subindex:02X} ({name}): the drive does not speak expedited SDO as expected")
+
+    def upload(self, node_id: int, index: int, subindex: int, name: str = "") -> bytes:
+        """Read ``index:subindex`` (expedited only); returns the data bytes."""
+        payload = bytearray(8)
+        _HEAD.pack_into(payload, 0, SDO_UPLOAD, index, subindex)
+        resp = self._transfer(node_id, index, subindex, payload, name, "upload")
+        cmd = resp[0]
+        if cmd & 0xE0 != 0x40 or not cmd & 0x02:
+            # 0x41: segmented upload (object larger than 4 bytes): not used by the gateway
+            self._abort(node_id, index, subindex, SDO_ABORT_BAD_COMMAND)
+            raise DriveError(f"node {node_id}: 0x{index:04X}:{subindex:02X} ({name}) answered with SDO command "
+                             f"0x{cmd:02X}, not an expedited upload: the object is larger than 4 bytes or the "
+                             f"drive is not CiA 301 conformant")
+        size = 4 - ((cmd >> 2) & 0x3) if cmd & 0x01 else 4
+        return bytes(resp[4:4 + size])
+
+    # -- typed helpers ----------------------------------------------------------------------
+    def write(self, node_id: int, index: int, subindex: int, fmt: str, value: int, name: str = "") -> None:
+        """Write an integer of struct type ``fmt`` (B b H h I i)."""
+        try:
+            data = struct.pack("<" + fmt, value)
+        except struct.error:
+            raise DriveError(f"node {node_id}: value {value} does not fit 0x{index:04X}:{subindex:02X} ({name}, "
+                             f"{TYPE_NAME[fmt]}): fix the configuration") from None
+        self.download(node_id, index, subindex, data, name)
+
+    def read(self, node_id: int, index: int, subindex: int, fmt: str, name: str = "") -> int:
+        """Read an integer of struct type ``fmt``; the answer's size must match the type."""
+        data = self.upload(node_id, index, subindex, name)
+        size = struct.calcsize(fmt)
+        if len(data) != size:
+            raise DriveError(f"node {node_id}: 0x{index:04X}:{subindex:02X} ({name}) answered {len(data)} bytes, "
+                             f"expected {size} ({TYPE_NAME[fmt]}): the drive's object has another data type than "
+                             f"the gateway assumes; check its EDS")
+        return struct.unpack("<" + fmt, data)[0]
+
+    # -- internals --------------------------------------------------------------------------
+    def _send(self, msg: can.Message, node_id: int, index: int, subindex: int, name: str) -> None:
+        try:
+            self.bus.send(msg, timeout=self.send_timeout_s)
+        except (can.CanError, OSError) as e:
+            raise DriveError(f"node {node_id}: could not send the SDO request for 0x{index:04X}:{subindex:02X} "
+                             f"({name}): {e}; check the CAN interface is up and connected") from e
+
+    def _abort(self, node_id: int, index: int, subindex: int, code: int) -> None:
+        payload = bytearray(8)
+        _ABORT.pack_into(payload, 0, SDO_ABORT, index, subindex, code)
+        try:
+            self.bus.send(can.Message(arbitration_id=COB_SDO_RX + node_id, data=payload, is_extended_id=False),
+                          timeout=self.send_timeout_s)
+        except (can.CanError, OSError):
+            pass  # best effort: the transfer has failed anyway
+
+    def _transfer(self, node_id: int, index: int, subindex: int, payload: bytearray, name: str, action: str) -> bytearray:
+        rx_id = COB_SDO_TX + node_id
+        self._send(can.Message(arbitration_id=COB_SDO_RX + node_id, data=payload, is_extended_id=False),
+                   node_id, index, subindex, name)
+        self.transfers += 1
+        deadline = self.clock() + self.timeout_s
+        while True:
+            remaining = deadline - self.clock()
+            if remaining <= 0:
+                self._abort(node_id, index, subindex, SDO_ABORT_TIMEOUT)
+                raise SdoTimeout(node_id, index, subindex, self.timeout_s, name)
+            msg = self.bus.recv(remaining)
+            if msg is None:
+                continue
+            if msg.arbitration_id != rx_id or msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+                if self.on_frame is not None:
+                    self.on_frame(msg)
+                continue
+            data = msg.data
+            if len(data) != 8:
+                self.stale_responses += 1
+                continue
+            cmd, r_index, r_sub = _HEAD.unpack_from(data, 0)
+            if cmd == SDO_ABORT and ((r_index == index and r_sub == subindex) or r_index == 0):
+                code = struct.unpack_from("<I", data, 4)[0]
+                raise SdoAbort(node_id, index, subindex, code, name, action)
+            if r_index != index or r_sub != subindex:
+                self.stale_responses += 1  # a late answer to an earlier request
+                continue
+            return data
