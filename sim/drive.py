@@ -37,6 +37,36 @@ from .dictionary import (ABORT_DEVICE_STATE, ABORT_NOT_MAPPABLE, ABORT_PDO_LENGT
                          ABORT_VALUE_RANGE, DriveDictionary, ObjectDef, SdoAbort)
 
 TWO_PI = 2.0 * math.pi
+
+# (index, subindex) keys of the objects the drive itself reads and writes
+K_ABORT_CONNECTION = (cia402.OD_ABORT_CONNECTION, 0)
+K_COMM_CYCLE_PERIOD = (cia402.OD_COMM_CYCLE_PERIOD, 0)
+K_CONSUMER_HEARTBEAT_1 = (cia402.OD_CONSUMER_HEARTBEAT, 1)
+K_CONTROLWORD = (cia402.OD_CONTROLWORD, 0)
+K_DIGITAL_OUTPUTS_1 = (cia402.OD_DIGITAL_OUTPUTS, 1)
+K_ERROR_CODE = (cia402.OD_ERROR_CODE, 0)
+K_ERROR_REGISTER = (cia402.OD_ERROR_REGISTER, 0)
+K_GEAR_RATIO_1 = (cia402.OD_GEAR_RATIO, 1)
+K_GEAR_RATIO_2 = (cia402.OD_GEAR_RATIO, 2)
+K_INTERPOLATION_TIME_PERIOD_1 = (cia402.OD_INTERPOLATION_TIME_PERIOD, 1)
+K_INTERPOLATION_TIME_PERIOD_2 = (cia402.OD_INTERPOLATION_TIME_PERIOD, 2)
+K_MAX_MOTOR_SPEED = (cia402.OD_MAX_MOTOR_SPEED, 0)
+K_MAX_TORQUE = (cia402.OD_MAX_TORQUE, 0)
+K_MODES_OF_OPERATION = (cia402.OD_MODES_OF_OPERATION, 0)
+K_MODES_OF_OPERATION_DISPLAY = (cia402.OD_MODES_OF_OPERATION_DISPLAY, 0)
+K_MOTOR_RATED_TORQUE = (cia402.OD_MOTOR_RATED_TORQUE, 0)
+K_POLARITY = (cia402.OD_POLARITY, 0)
+K_POSITION_ACTUAL = (cia402.OD_POSITION_ACTUAL, 0)
+K_POSITION_ENCODER_RESOLUTION_1 = (cia402.OD_POSITION_ENCODER_RESOLUTION, 1)
+K_POSITION_ENCODER_RESOLUTION_2 = (cia402.OD_POSITION_ENCODER_RESOLUTION, 2)
+K_PRODUCER_HEARTBEAT = (cia402.OD_PRODUCER_HEARTBEAT, 0)
+K_QUICK_STOP_OPTION = (cia402.OD_QUICK_STOP_OPTION, 0)
+K_SI_UNIT_VELOCITY = (cia402.OD_SI_UNIT_VELOCITY, 0)
+K_STATUSWORD = (cia402.OD_STATUSWORD, 0)
+K_TARGET_TORQUE = (cia402.OD_TARGET_TORQUE, 0)
+K_TORQUE_ACTUAL = (cia402.OD_TORQUE_ACTUAL, 0)
+K_TORQUE_SLOPE = (cia402.OD_TORQUE_SLOPE, 0)
+K_VELOCITY_ACTUAL = (cia402.OD_VELOCITY_ACTUAL, 0)
 AUTO_TRANSITION_FALLBACK_S = 0.5   # FRA -> FAULT / QSA -> SOD without SYNC (drive not cycling)
 PDO_NOT_VALID = cia402.COB_ID_INVALID
 PDO_EXTENDED = 1 << 29             # COB-ID bit 29: 29-bit identifier (not supported)
@@ -294,11 +324,11 @@ class Drive:
 
     # ===== heartbeat ===========================================================================
     def _restart_heartbeat(self, t: float) -> None:
-        ms = self.od[(cia402.OD_PRODUCER_HEARTBEAT, 0)]
+        ms = self.od[K_PRODUCER_HEARTBEAT]
         self.hb_next = t + ms / 1000.0 if ms and self.nmt is not NmtState.BOOTING else None
 
     def _update_consumer_config(self) -> None:
-        v = self.od[(cia402.OD_CONSUMER_HEARTBEAT, 1)]
+        v = self.od[K_CONSUMER_HEARTBEAT_1]
         node, ms = (v >> 16) & 0xFF, v & 0xFFFF
         if node == 0 or ms == 0:
             self.consumer_node, self.consumer_timeout_s = 0, 0.0
@@ -323,7 +353,7 @@ class Drive:
         """6007h reaction (heartbeat loss, NMT stop, reset communication), in Operation Enabled."""
         if self.state is not State.OPERATION_ENABLED:
             return
-        option = self.od[(cia402.OD_ABORT_CONNECTION, 0)]
+        option = self.od[K_ABORT_CONNECTION]
         if option == 1:
             self._raise_fault(t, code, emcy=True)
         elif option == 2:
@@ -344,7 +374,7 @@ class Drive:
             if not self.heartbeat_suppressed and self.nmt is not NmtState.BOOTING:
                 self._hb_msg.data[0] = self.nmt.value
                 self._send(self._hb_msg)
-            ms = self.od[(cia402.OD_PRODUCER_HEARTBEAT, 0)]
+            ms = self.od[K_PRODUCER_HEARTBEAT]
             self.hb_next = (self.hb_next + ms / 1000.0) if ms else None
             if self.hb_next is not None and self.hb_next < t:
                 self.hb_next = t + ms / 1000.0     # fell behind (stall): no burst
@@ -375,8 +405,8 @@ class Drive:
         self._send(self._emcy_msg)
 
     def _refresh_error_objects(self) -> None:
-        self.od[(cia402.OD_ERROR_REGISTER, 0)] = self._error_register()
-        self.od[(cia402.OD_ERROR_CODE, 0)] = self.fault_code
+        self.od[K_ERROR_REGISTER] = self._error_register()
+        self.od[K_ERROR_CODE] = self.fault_code
 
     def _set_warning(self, code: int) -> None:
         if code in self.warnings:
@@ -433,7 +463,7 @@ class Drive:
         new_state, _number = nxt
         self.state = new_state
         if new_state is State.QUICK_STOP_ACTIVE:
-            option = self.od[(cia402.OD_QUICK_STOP_OPTION, 0)]
+            option = self.od[K_QUICK_STOP_OPTION]
             if option == QUICK_STOP_IMMEDIATE:
                 self.state = State.SWITCH_ON_DISABLED          # transition 12 at once
             elif option not in QUICK_STOP_STAY:
@@ -473,7 +503,7 @@ class Drive:
         sw = cia402.STATUSWORD_OF[self.state] | cia402.SW_REMOTE
         if self.state in _VOLTAGE_STATES:
             sw |= cia402.SW_VOLTAGE_ENABLED
-        if self.state is State.OPERATION_ENABLED and self.od[(cia402.OD_MODES_OF_OPERATION_DISPLAY, 0)] == cia402.MODE_CST:
+        if self.state is State.OPERATION_ENABLED and self.od[K_MODES_OF_OPERATION_DISPLAY] == cia402.MODE_CST:
             sw |= cia402.SW_DRIVE_FOLLOWS_COMMAND
         if self.internal_limit:
             sw |= cia402.SW_INTERNAL_LIMIT
@@ -484,7 +514,7 @@ class Drive:
     # ===== outputs ===============================================================================
     @property
     def torque_enabled(self) -> bool:
-        return self.state is State.OPERATION_ENABLED and self.od[(cia402.OD_MODES_OF_OPERATION_DISPLAY, 0)] == cia402.MODE_CST
+        return self.state is State.OPERATION_ENABLED and self.od[K_MODES_OF_OPERATION_DISPLAY] == cia402.MODE_CST
 
     def _update_outputs(self, at_sync: bool) -> None:
         """Torque demand and brake from the state and the active targets."""
@@ -493,36 +523,36 @@ class Drive:
             self.demand_permille = 0.0
             self.internal_limit = False
         elif at_sync:
-            target = 0 if self.last_controlword & cia402.CW_HALT_BIT else od[(cia402.OD_TARGET_TORQUE, 0)]
-            limit = od[(cia402.OD_MAX_TORQUE, 0)]
+            target = 0 if self.last_controlword & cia402.CW_HALT_BIT else od[K_TARGET_TORQUE]
+            limit = od[K_MAX_TORQUE]
             clipped = -limit if target < -limit else limit if target > limit else target
             self.internal_limit = clipped != target
-            step = od[(cia402.OD_TORQUE_SLOPE, 0)] * self.period_s
+            step = od[K_TORQUE_SLOPE] * self.period_s
             delta = clipped - self.demand_permille
             self.demand_permille += -step if delta < -step else step if delta > step else delta
         self.torque_Nm = self.demand_permille * self._torque_Nm_per_permille
         self.brake_engaged = self.brakes_fitted and (
-            self.state is not State.OPERATION_ENABLED or bool(od[(cia402.OD_DIGITAL_OUTPUTS, 1)] & cia402.DO_SET_BRAKE))
+            self.state is not State.OPERATION_ENABLED or bool(od[K_DIGITAL_OUTPUTS_1] & cia402.DO_SET_BRAKE))
 
     # ===== units =================================================================================
     def _update_units(self) -> None:
         od = self.od
-        inc, revs = od[(cia402.OD_POSITION_ENCODER_RESOLUTION, 1)], od[(cia402.OD_POSITION_ENCODER_RESOLUTION, 2)]
-        g_motor, g_shaft = od[(cia402.OD_GEAR_RATIO, 1)], od[(cia402.OD_GEAR_RATIO, 2)]
+        inc, revs = od[K_POSITION_ENCODER_RESOLUTION_1], od[K_POSITION_ENCODER_RESOLUTION_2]
+        g_motor, g_shaft = od[K_GEAR_RATIO_1], od[K_GEAR_RATIO_2]
         gear = g_motor / g_shaft
         counts_per_motor_rev = inc / revs
         self._counts_per_rad = gear * counts_per_motor_rev / TWO_PI
-        if od[(cia402.OD_SI_UNIT_VELOCITY, 0)] == cia402.SI_VELOCITY_RPM:
+        if od[K_SI_UNIT_VELOCITY] == cia402.SI_VELOCITY_RPM:
             self._vel_per_rad_s = gear * 60.0 / TWO_PI
         else:
             self._vel_per_rad_s = gear * counts_per_motor_rev / TWO_PI
-        self._torque_Nm_per_permille = od[(cia402.OD_MOTOR_RATED_TORQUE, 0)] * self.rated_unit_Nm * gear / 1000.0
-        pol = od[(cia402.OD_POLARITY, 0)]
+        self._torque_Nm_per_permille = od[K_MOTOR_RATED_TORQUE] * self.rated_unit_Nm * gear / 1000.0
+        pol = od[K_POLARITY]
         self._sign_pos = -1 if pol & 0x80 else 1
         self._sign_vel = -1 if pol & 0x40 else 1
         self._gear = gear
-        val, exp = od[(cia402.OD_INTERPOLATION_TIME_PERIOD, 1)], od[(cia402.OD_INTERPOLATION_TIME_PERIOD, 2)]
-        cycle_us = od[(cia402.OD_COMM_CYCLE_PERIOD, 0)]
+        val, exp = od[K_INTERPOLATION_TIME_PERIOD_1], od[K_INTERPOLATION_TIME_PERIOD_2]
+        cycle_us = od[K_COMM_CYCLE_PERIOD]
         if val:
             self.period_s = val * 10.0 ** exp
         elif cycle_us:
@@ -533,7 +563,7 @@ class Drive:
 
     def check_speed(self, drum_speed_rad_s: float, t: float) -> None:
         """Motor speed above 6080h in Operation Enabled: fault 8400h."""
-        if self.torque_enabled and abs(drum_speed_rad_s * self._gear * 60.0 / TWO_PI) > self.od[(cia402.OD_MAX_MOTOR_SPEED, 0)]:
+        if self.torque_enabled and abs(drum_speed_rad_s * self._gear * 60.0 / TWO_PI) > self.od[K_MAX_MOTOR_SPEED]:
             self._raise_fault(t, EMCY_OVERSPEED, emcy=True)
 
     # ===== sampling (plant -> objects) ===========================================================
@@ -549,14 +579,14 @@ class Drive:
         if self.encoder_jump_cycles != 0:
             counts += self.encoder_jump_counts
         counts *= self._sign_pos
-        v[(cia402.OD_POSITION_ACTUAL, 0)] = ((counts + 0x80000000) & 0xFFFFFFFF) - 0x80000000
+        v[K_POSITION_ACTUAL] = ((counts + 0x80000000) & 0xFFFFFFFF) - 0x80000000
         vel *= self._sign_vel
-        v[(cia402.OD_VELOCITY_ACTUAL, 0)] = max(-0x80000000, min(0x7FFFFFFF, vel))
-        v[(cia402.OD_TORQUE_ACTUAL, 0)] = max(-32768, min(32767, round(self.demand_permille)))
-        v[(cia402.OD_STATUSWORD, 0)] = self.statusword()
+        v[K_VELOCITY_ACTUAL] = max(-0x80000000, min(0x7FFFFFFF, vel))
+        v[K_TORQUE_ACTUAL] = max(-32768, min(32767, round(self.demand_permille)))
+        v[K_STATUSWORD] = self.statusword()
 
     def freeze_encoder(self, frozen: bool) -> None:
-        self.encoder_frozen = (self.od[(cia402.OD_POSITION_ACTUAL, 0)] * self._sign_pos) if frozen else None
+        self.encoder_frozen = (self.od[K_POSITION_ACTUAL] * self._sign_pos) if frozen else None
 
     # ===== SYNC ==================================================================================
     def on_sync(self, t: float) -> None:
@@ -577,7 +607,7 @@ class Drive:
                         self._unpack(p, p.pending)
                         p.fresh = False
                         if p.has_controlword:
-                            self.apply_controlword(self.od[(cia402.OD_CONTROLWORD, 0)], t)
+                            self.apply_controlword(self.od[K_CONTROLWORD], t)
                     elif p.ever:
                         self.rpdo_missed += 1
         self._update_outputs(at_sync=True)
@@ -612,11 +642,11 @@ class Drive:
         for key, codec, offset in p.entries:
             v[key] = codec.unpack_from(data, offset)[0]
         if p.has_mode:
-            mode = v[(cia402.OD_MODES_OF_OPERATION, 0)]
+            mode = v[K_MODES_OF_OPERATION]
             if mode in (0, cia402.MODE_CST):
-                v[(cia402.OD_MODES_OF_OPERATION_DISPLAY, 0)] = mode
+                v[K_MODES_OF_OPERATION_DISPLAY] = mode
             else:
-                v[(cia402.OD_MODES_OF_OPERATION, 0)] = v[(cia402.OD_MODES_OF_OPERATION_DISPLAY, 0)]  # unsupported: ignored
+                v[K_MODES_OF_OPERATION] = v[K_MODES_OF_OPERATION_DISPLAY]  # unsupported: ignored
 
     # ===== RPDO / SDO reception ==================================================================
     def on_rpdo(self, p: Pdo, data, dlc: int, t: float) -> None:
@@ -641,7 +671,7 @@ class Drive:
             return
         self._unpack(p, data)
         if p.has_controlword:
-            self.apply_controlword(self.od[(cia402.OD_CONTROLWORD, 0)], t)
+            self.apply_controlword(self.od[K_CONTROLWORD], t)
         else:
             self._update_outputs(at_sync=False)
 
@@ -747,7 +777,7 @@ class Drive:
         elif index == cia402.OD_CONSUMER_HEARTBEAT:
             self._update_consumer_config()
         elif index == cia402.OD_MODES_OF_OPERATION:
-            self.od[(cia402.OD_MODES_OF_OPERATION_DISPLAY, 0)] = value
+            self.od[K_MODES_OF_OPERATION_DISPLAY] = value
             self._update_outputs(at_sync=False)
         elif index == cia402.OD_CONTROLWORD:
             self.apply_controlword(value, t)
@@ -780,8 +810,8 @@ class Drive:
             offset += d.size
         p.entries = entries
         p.length = offset
-        p.has_controlword = any(k == (cia402.OD_CONTROLWORD, 0) for k, _, _ in entries)
-        p.has_mode = any(k == (cia402.OD_MODES_OF_OPERATION, 0) for k, _, _ in entries)
+        p.has_controlword = any(k == K_CONTROLWORD for k, _, _ in entries)
+        p.has_mode = any(k == K_MODES_OF_OPERATION for k, _, _ in entries)
         p.fresh = False
         if p.transmit:
             p.msg = can.Message(arbitration_id=p.cob_id, data=bytearray(offset), is_extended_id=False)

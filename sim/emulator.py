@@ -206,7 +206,7 @@ class DriveEmulator:
         self._layout_dirty = True
         self._wire = WireModel(config.bus.bitrate) if self.wire_time else None
         self._timed: list[tuple[float, int, str, can.Message]] = []      # (release_t, seq, direction, msg)
-        self._cycled: list[list] = []                                     # [remaining SYNCs, seq, direction, msg]
+        self._cycled: list[tuple[int, int, str, can.Message]] = []        # (release after SYNC n, seq, direction, msg)
         self._flood: tuple[int, int, int, can.Message] | None = None     # (per_sync, syncs left, _, msg)
         self._event_t = 0.0
         self._in_sync = False
@@ -321,6 +321,7 @@ class DriveEmulator:
             except queue.Empty:
                 return
             if at_sync is None or at_sync <= self.sync_count:
+                self._event_t = now
                 fn(self, now)
                 self._apply_outputs(now)
             else:
@@ -414,8 +415,6 @@ class DriveEmulator:
             if targets is None:
                 st.ignored += 1
                 return
-            if not self.lockstep:
-                self._advance_to(t)
             for d, p in targets:
                 d.on_rpdo(p, msg.data, msg.dlc, t)
         self._apply_outputs(t)
@@ -440,7 +439,8 @@ class DriveEmulator:
         st = self.stats
         self.sync_count += 1
         st.syncs += 1
-        st.max_cycle_bits = max(st.max_cycle_bits, st._cycle_bits)
+        if st.syncs > 1:                    # the first interval holds the whole bring-up
+            st.max_cycle_bits = max(st.max_cycle_bits, st._cycle_bits)
         st._cycle_bits = frame_bits(0)
         self._sync_rx_t = t
         while self._scheduled and self._scheduled[0][0] <= self.sync_count:
@@ -475,16 +475,11 @@ class DriveEmulator:
             self._in_sync = False
         self._apply_outputs(t)
         # 3. frames held for a number of cycles
-        if self._cycled:
-            due = []
-            for e in self._cycled:
-                e[0] -= 1
-                if e[0] <= 0:
-                    due.append(e)
-            if due:
-                self._cycled = [e for e in self._cycled if e[0] > 0]
-                for _, _, direction, msg in due:
-                    self._release(direction, msg, t)
+        if self._cycled and self._cycled[0][0] <= self.sync_count:
+            due = [e for e in self._cycled if e[0] <= self.sync_count]
+            self._cycled = [e for e in self._cycled if e[0] > self.sync_count]
+            for _, _, direction, msg in due:
+                self._release(direction, msg, t)
 
     def _sampler(self, d: Drive) -> Callable[[], None]:
         def sample_now() -> None:
@@ -537,7 +532,8 @@ class DriveEmulator:
         held = self._pool.copy(msg) if direction == "out" else msg
         self._seq += 1
         if rule.delay_cycles > 0:
-            self._cycled.append([rule.delay_cycles, self._seq, direction, held])
+            self._cycled.append((self.sync_count + rule.delay_cycles, self._seq, direction, held))
+            self._cycled.sort(key=lambda e: (e[0], e[1]))
         else:
             self._timed.append((now + rule.delay_s, self._seq, direction, held))
             self._timed.sort(key=lambda e: (e[0], e[1]))
@@ -650,3 +646,33 @@ def run_emulator_process(config: Config, interface: str | None = None, channel: 
             log.exception("emulator: bus shutdown failed")
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sim.emulator``: the lab's stand-alone emulator process."""
+    import argparse  # noqa: PLC0415
+
+    from cspr_hil.config import load_config  # noqa: PLC0415
+
+    ap = argparse.ArgumentParser(prog="python -m sim.emulator", description=main.__doc__)
+    ap.add_argument("--config", default=None, help="configuration directory (default: the shipped configs/)")
+    ap.add_argument("--interface", default=None, help="python-can interface (default: bus.toml)")
+    ap.add_argument("--channel", default=None, help="python-can channel (default: bus.toml)")
+    ap.add_argument("--timing", choices=("lockstep", "realtime"), default=None, help="default: emulator.toml")
+    ap.add_argument("--period-s", type=float, default=0.002, help="Ts until the gateway writes 60C2h/1006h")
+    ap.add_argument("--status-interval-s", type=float, default=0.0, help="print counters this often (0: never)")
+    args = ap.parse_args(argv)
+    try:
+        config = load_config(args.config)
+        stats = run_emulator_process(config, args.interface, args.channel, timing=args.timing, period_s=args.period_s,
+                                     status_interval_s=args.status_interval_s, status=lambda s: print(s, flush=True))
+    except CsprError as e:
+        print(f"error: {e}", flush=True)
+        return 2
+    print(f"stopped: {stats.syncs} SYNCs, frames in/out {stats.frames_in}/{stats.frames_out}, "
+          f"bus load {100 * stats.bus_load():.1f} %", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -80,28 +80,39 @@ class Collector(can.Listener):
 class Client:
     """canopen Network on its own virtual bus + raw frame access, driving the emulator."""
 
-    def __init__(self, cfg, timing="lockstep", **emu_kw):
-        self.channel = f"test-emu-{time.monotonic_ns()}-{next(_ids)}"
+    def __init__(self, cfg, timing="lockstep", *, interface="virtual", channel=None, **emu_kw):
+        """``interface``/``channel`` given: talk to an emulator elsewhere (no in-process one)."""
         self.cfg = cfg
-        self.emu_bus = can.Bus(interface="virtual", channel=self.channel)
         self.net = canopen.Network()
         self.net.NOTIFIER_CYCLE = 0.02          # its receive thread stops within this on disconnect
         self.rx = Collector()
         self.last_frames: list[can.Message] = []
         self.net.listeners.append(self.rx)
-        self.net.connect(interface="virtual", channel=self.channel)
-        self.nodes = {n: self.net.add_node(n, canopen.import_od(str(EDS), n)) for n in cfg.drives.node_ids}
-        for node in self.nodes.values():
-            node.sdo.RESPONSE_TIMEOUT = 1.0
-        self.emu = DriveEmulator(cfg, self.emu_bus, timing=timing, boot_time_s=0.005, **emu_kw)
-        self.emu.start()
-        self.rx.wait(lambda m: m.arbitration_id in {0x700 + n for n in cfg.drives.node_ids} and m.data[0] == 0, n=3)
+        self.emu = self.emu_bus = None
+        if channel is None:
+            channel = f"test-emu-{time.monotonic_ns()}-{next(_ids)}"
+            self.emu_bus = can.Bus(interface="virtual", channel=channel)
+        self.channel = channel
+        try:
+            self.net.connect(interface=interface, channel=channel)
+            self.nodes = {n: self.net.add_node(n, canopen.import_od(str(EDS), n)) for n in cfg.drives.node_ids}
+            for node in self.nodes.values():
+                node.sdo.RESPONSE_TIMEOUT = 1.0
+            if self.emu_bus is not None:
+                self.emu = DriveEmulator(cfg, self.emu_bus, timing=timing, boot_time_s=0.005, **emu_kw)
+                self.emu.start()
+                self.rx.wait(lambda m: m.arbitration_id in {0x700 + n for n in cfg.drives.node_ids} and m.data[0] == 0, n=3)
+        except BaseException:
+            self.close()
+            raise
 
     def close(self):
-        self.emu.stop()
+        if self.emu is not None:
+            self.emu.stop()
         self.net.disconnect()
-        self.emu_bus.shutdown()
-        assert self.emu.error is None, self.emu.error
+        if self.emu_bus is not None:
+            self.emu_bus.shutdown()
+        assert self.emu is None or self.emu.error is None, self.emu.error
 
     # ----- raw frames ------------------------------------------------------------------------------
     def send(self, cob, data=b""):
