@@ -146,6 +146,7 @@ class DriveNetwork(ABC):
         Operation Enabled and follow the torque target (statusword bit 12). Always False once
         begin_disable() was called."""
         if self.mode is Mode.DISABLING:
+            self._choose_disable()
             return False
         if self._cw_cycle == self.cycle:
             return self._all_enabled
@@ -156,6 +157,8 @@ class DriveNetwork(ABC):
         for i in range(3):
             state = self.states[i]
             self.controlwords[i] = next_command_towards_enabled(state, self.controlwords[i])
+            if state is State.OPERATION_ENABLED:
+                self._reached[i] = True
             if not (state is State.OPERATION_ENABLED and self.statuswords[i] & SW_DRIVE_FOLLOWS_COMMAND):
                 all_enabled = False
         self._all_enabled = all_enabled
@@ -170,7 +173,9 @@ class DriveNetwork(ABC):
         return all_enabled
 
     def begin_disable(self) -> None:
-        """From the next cycle on, send disable operation then disable voltage; never blocks."""
+        """From the next cycle on, send disable operation (transition 5) while a drive is
+        Operation Enabled, else disable voltage (9/10/7/12); never blocks. The word is chosen
+        from the cycle's fresh statusword, in step_enable() or at the latest in write_torques()."""
         self.mode = Mode.DISABLING
         self._all_enabled = False
 
@@ -214,15 +219,20 @@ class DriveNetwork(ABC):
         self._faults.append(DriveFault(node_id, kind, code, message, self.clock() if now is None else now))
 
     def _begin_cycle(self) -> None:
-        """Common start of a cycle: count it, clear ``fresh``, step the disable sequence."""
+        """Common start of a cycle: count it, clear ``fresh``."""
         self.cycle += 1
         self.counters["cycles"] += 1
         self.fresh[:] = False
-        if self.mode is Mode.DISABLING:
-            for i in range(3):
-                # transition 5 (disable operation) first, then 9/10/7/12 (disable voltage)
-                self.controlwords[i] = (Command.DISABLE_OPERATION.word if self.states[i] is State.OPERATION_ENABLED
-                                        else Command.DISABLE_VOLTAGE.word)
+
+    def _choose_disable(self) -> None:
+        """This cycle's disable controlwords (once per cycle; implementations call it from
+        write_torques so the sequence advances without step_enable)."""
+        if self.mode is not Mode.DISABLING or self._cw_cycle == self.cycle:
+            return
+        self._cw_cycle = self.cycle
+        for i in range(3):
+            self.controlwords[i] = (Command.DISABLE_OPERATION.word if self.states[i] is State.OPERATION_ENABLED
+                                    else Command.DISABLE_VOLTAGE.word)
 
     def _reset_power_tracking(self, statuswords: Sequence[int]) -> None:
         """After (re)configuration: take the drives' statuswords as they are, nothing commanded."""

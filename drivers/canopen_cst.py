@@ -431,6 +431,7 @@ class Cia402CstNetwork(DriveNetwork):
         if self._rpdo_cycle == self.cycle:
             self.counters["rpdo_rewrites"] += 1
         self._rpdo_cycle = self.cycle
+        self._choose_disable()
         k, top = self.permille_per_Nm, self.max_permille
         for i in range(3):
             t = float(torque_Nm[i])
