@@ -25,8 +25,8 @@ Rules (documented choices):
   ``next_sync_s``, default the SYNC send time + period_s): that RPDO1 acts one SYNC late.
 - Drive heartbeat lost: no heartbeat for HEARTBEAT_TIMEOUT_FACTOR x 1017h + 2 periods (the
   network only reads the bus inside start_cycle/wait_feedback, so reception may lag a cycle).
-- Torque: drum N m -> per mille of 6076h (x gear), rounded to nearest (halves away from zero), saturated to +-6072h
-  (and INT16). A non-finite command holds the drive's previous per mille value and is a
+- Torque: drum N m -> per mille of 6076h (x gear), rounded to nearest (halves away from
+  zero), saturated to +-6072h (and INT16). A non-finite command holds the drive's previous per mille value and is a
   ``bad-command`` fault.
 - Position plausibility: a jump larger than 2 x 6080h (plus 16 increments) over the elapsed
   cycles is rejected (``bad-value``); so is a velocity above 2 x 6080h.
@@ -401,7 +401,8 @@ class Cia402CstNetwork(DriveNetwork):
         clock, recv, handle = self.clock, self._recv, self._safe_handle
         while True:
             remaining = deadline_s - clock()
-            msg = recv(remaining if remaining > 0.0 else 0.0)
+            # 0 = poll what is queued; long waits in slices (an infinite deadline is allowed)
+            msg = recv(0.0 if remaining <= 0.0 else remaining if remaining < 0.5 else 0.5)
             if msg is None:
                 if remaining <= 0.0:
                     break

@@ -354,3 +354,14 @@ def test_make_bus_error_names_the_interface():
         pass
     with pytest.raises(DriveError, match="socketcan.*can-none-such|can-none-such"):
         make_bus(BusConfig(interface="socketcan", channel="can-none-such"))
+
+
+def test_infinite_deadlines_are_accepted():
+    with live_rig() as r:
+        r.net.start_cycle(math.inf)                                     # lockstep: nothing is late
+        for n in (1, 2, 3):
+            r.peer.tpdo1(n, OE)
+            r.peer.tpdo2(n, 0)
+        assert r.net.wait_feedback(math.inf)
+        r.net.write_torques(np.zeros(3))
+        assert r.net.counters["late_rpdo"] == 0

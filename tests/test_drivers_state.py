@@ -233,3 +233,14 @@ def test_enable_timeout_names_the_reason_once():
 ])
 def test_next_command_table(state, last, expected):
     assert next_command_towards_enabled(state, last) == expected
+
+
+def test_disable_sequence_advances_without_step_enable():
+    with live_rig() as r:
+        drv = Driver(r, [Device(S.OPERATION_ENABLED) for _ in range(3)])
+        drv.until_enabled()
+        r.net.begin_disable()
+        for _ in range(3):
+            drv.cycle(step_calls=0)                  # the executive only writes torques now
+        assert [cws[0] for cws in drv.sent[-3:]] == [0x07, 0x00, 0x00]
+        assert drv.devices[2].state is S.SWITCH_ON_DISABLED
