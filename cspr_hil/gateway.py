@@ -187,6 +187,7 @@ class Gateway:
     BRAKE_ENGAGE_S = 0.05         # keep holding while the brakes engage
     DISABLE_MAX_S = 0.2
     REST_SPEED_M_S = 2e-3
+    HOLD_DAMPING_1_S = 8.0
 
     def __init__(self, cfg: Config, scenario: ScenarioConfig, controller: ControllerConfig, network: DriveNetwork, *,
                  lockstep: bool, telemetry=None, duration_s: float | None = None, lockstep_timeout_s: float = 0.2,
@@ -288,8 +289,8 @@ class Gateway:
         """Static tensions for the measured pose plus viscous damping of the motion."""
         _, V = unit_vectors(self.rig.anchors, p)
         m = self.rig.load.mass_kg
-        damping = 8.0 * m * v                          # ~ 8 1/s: rest within about half a second
-        T = np.linalg.solve(V, m * self.rig.gravity - damping)
+        # net force on the load m g - V T = -c m v (c = 8 1/s: rest within about half a second)
+        T = np.linalg.solve(V, m * (self.rig.gravity + self.HOLD_DAMPING_1_S * v))
         return np.clip(T, self.rig.cables.tension_min_N, self.rig.cables.tension_max_N)
 
     # ----- one cycle ------------------------------------------------------------------------

@@ -59,9 +59,11 @@ def run_session(cfg: Config, scenario: ScenarioConfig, controller: ControllerCon
                 duration_s: float | None = None, can_log: str | None = None,
                 telemetry_factory: Callable | None = None, inject: Callable | None = None,
                 emulator_kwargs: dict | None = None, realtime_options: dict | None = None,
-                clock=None, on_event=None) -> SessionOutput:
+                clock=None, on_event=None, configure: Callable | None = None, lockstep_timeout_s: float = 0.2,
+                wrap_bus: Callable | None = None) -> SessionOutput:
     """Run one scenario through the gateway. ``bus`` None: a private virtual channel with the
-    built-in emulator. ``inject(emulator)`` is called once the drives have booted (fault hooks)."""
+    built-in emulator. ``inject(emulator)`` is called once the drives have booted (fault hooks);
+    ``configure(gateway)`` just before the run; ``wrap_bus(bus)`` may wrap the gateway's bus."""
     from drivers.canopen_cst import Cia402CstNetwork, make_bus  # noqa: PLC0415
 
     from .buswatch import BusRecorder  # noqa: PLC0415
@@ -70,6 +72,7 @@ def run_session(cfg: Config, scenario: ScenarioConfig, controller: ControllerCon
     if lockstep and not emulate:
         raise ConfigError("--lockstep", "lockstep", "lockstep needs the built-in emulator (it advances the plant per SYNC)")
     gw = Gateway(cfg, scenario, controller, None, lockstep=lockstep, duration_s=duration_s, clock=clock, on_event=on_event,
+                 lockstep_timeout_s=lockstep_timeout_s,
                  realtime_options=None if lockstep else (realtime_options if realtime_options is not None else {"timer_slack_ns": 1, "freeze_gc": True}))
     opened = []
     emu = tele = rec = None
@@ -91,12 +94,14 @@ def run_session(cfg: Config, scenario: ScenarioConfig, controller: ControllerCon
         rec_bus = make_bus(bus_cfg)
         opened.append(rec_bus)
         rec = BusRecorder(rec_bus, bus_cfg.bitrate, can_log)
-        gw.net = Cia402CstNetwork(gw_bus, cfg.drives, controller.period_s)
+        gw.net = Cia402CstNetwork(wrap_bus(gw_bus) if wrap_bus else gw_bus, cfg.drives, controller.period_s)
         if telemetry_factory is not None:
             tele = telemetry_factory(gw)
             gw.telemetry = tele
             if tele is not None:
                 tele.start()
+        if configure is not None:
+            configure(gw)
         bits0 = rec.mark()[0]
         result = gw.run()
         bits = rec.mark()[0] - bits0

@@ -51,6 +51,7 @@ class Plant:
         self.torque_Nm = np.zeros(3)
         self.time_s = 0.0
         self.slack = np.zeros(3, dtype=bool)
+        self.external_force_N = np.zeros(3)
         self._anch = [tuple(float(c) for c in a) for a in self.anchors]
         self._mg = tuple(float(c) for c in self.m * self.g)
         self._Wl = self._W.tolist(); self._rl = self.r.tolist(); self._Jl = self.J.tolist()
@@ -104,6 +105,12 @@ class Plant:
         _, V = unit_vectors(self.anchors, p)
         return self.r * static_tensions(V, self.m, self.g)
 
+    def set_external_force(self, force_N) -> None:
+        """A force on the load from outside the model (a hand lifting it, a collision): it enters
+        the load's generalised force of Eq. 4. Zero by default."""
+        self.external_force_N[:] = force_N
+        self._mg = tuple(float(c) for c in self.m * self.g + self.external_force_N)
+
     def set_brakes(self, engaged) -> None:
         """Engage (True) or release the holding brake of each motor; engaging locks it."""
         engaged = np.asarray(engaged, dtype=bool)
@@ -141,7 +148,7 @@ class Plant:
         w = -vt / self.r                               # theta_dot on the constraint
         rhs_m = torque - self._friction(w)              # motor-side generalised force
         A = self.m * np.eye(3) + (V * self._W) @ V.T
-        b = self.m * self.g - V @ (rhs_m / self.r) - V @ (self._W * vdot_t_v)
+        b = self.m * self.g + self.external_force_N - V @ (rhs_m / self.r) - V @ (self._W * vdot_t_v)
         a = np.linalg.solve(A, b)
         theta_dd = -(V.T @ a + vdot_t_v) / self.r
         tension = (rhs_m - self.J * theta_dd) / self.r
@@ -234,7 +241,7 @@ class Plant:
         """Eq. 4 with the active constraints (taut cables, locked motors)."""
         p, v, w = x[0:3], x[3:6], x[9:12]
         rho, V, phi = self._gap(x)
-        Q = np.concatenate([self.m * self.g, torque - self._friction(w)])
+        Q = np.concatenate([self.m * self.g + self.external_force_N, torque - self._friction(w)])
         free = ~self.brakes
         active = taut.copy()
         for _ in range(4):

@@ -111,3 +111,19 @@ def test_approach_move_is_tension_feasible(cfg):
     U = d / np.linalg.norm(d, axis=2)[..., None]
     T = np.linalg.solve(np.transpose(U, (0, 2, 1)), (cfg.rig.load.mass_kg * (cfg.rig.gravity - a))[..., None])[..., 0]
     assert T.min() >= cfg.rig.cables.tension_min_N and T.max() <= cfg.rig.cables.tension_max_N
+
+
+def test_hold_tensions_damp_the_motion(cfg):
+    """The stop sequence's hold: static tensions for the pose plus a force opposing the velocity."""
+    from cspr_hil.gateway import Gateway
+    from cspr_hil.kinematics import unit_vectors
+    gw = Gateway(cfg, cfg.scenario("line"), cfg.controller("mpc-ei"), None, lockstep=True)
+    p = np.array([0.05, 0.33, -1.02])
+    v = np.array([0.1, -0.05, 0.02])
+    T = gw._hold_tensions(p, v)
+    _, V = unit_vectors(cfg.rig.anchors, p)
+    force = cfg.rig.load.mass_kg * cfg.rig.gravity - V @ T
+    assert force @ v < 0                                      # it brakes, never pushes
+    np.testing.assert_allclose(force, -gw.HOLD_DAMPING_1_S * cfg.rig.load.mass_kg * v, atol=1e-9)
+    T0 = gw._hold_tensions(p, np.zeros(3))
+    np.testing.assert_allclose(cfg.rig.load.mass_kg * cfg.rig.gravity - V @ T0, 0, atol=1e-9)
