@@ -38,6 +38,18 @@ from .dictionary import (ABORT_DEVICE_STATE, ABORT_NOT_MAPPABLE, ABORT_PDO_LENGT
 
 TWO_PI = 2.0 * math.pi
 
+AUTO_TRANSITION_FALLBACK_S = 0.5   # FRA -> FAULT / QSA -> SOD without SYNC (drive not cycling)
+PDO_NOT_VALID = cia402.COB_ID_INVALID
+PDO_EXTENDED = 1 << 29             # COB-ID bit 29: 29-bit identifier (not supported)
+
+EMCY_PDO_LENGTH_ERROR = 0x8210
+EMCY_PDO_LENGTH_EXCEEDED = 0x8220
+EMCY_COMMUNICATION = 0x8100
+EMCY_OVERSPEED = 0x8400            # CiA 402: velocity (speed controller) error
+
+QUICK_STOP_IMMEDIATE = 0            # 605Ah: disable drive function at once
+QUICK_STOP_STAY = range(5, 9)       # 605Ah 5..8: stay in QUICK STOP ACTIVE
+
 # (index, subindex) keys of the objects the drive itself reads and writes
 K_ABORT_CONNECTION = (cia402.OD_ABORT_CONNECTION, 0)
 K_COMM_CYCLE_PERIOD = (cia402.OD_COMM_CYCLE_PERIOD, 0)
@@ -67,18 +79,6 @@ K_TARGET_TORQUE = (cia402.OD_TARGET_TORQUE, 0)
 K_TORQUE_ACTUAL = (cia402.OD_TORQUE_ACTUAL, 0)
 K_TORQUE_SLOPE = (cia402.OD_TORQUE_SLOPE, 0)
 K_VELOCITY_ACTUAL = (cia402.OD_VELOCITY_ACTUAL, 0)
-AUTO_TRANSITION_FALLBACK_S = 0.5   # FRA -> FAULT / QSA -> SOD without SYNC (drive not cycling)
-PDO_NOT_VALID = cia402.COB_ID_INVALID
-PDO_EXTENDED = 1 << 29             # COB-ID bit 29: 29-bit identifier (not supported)
-
-EMCY_PDO_LENGTH_ERROR = 0x8210
-EMCY_PDO_LENGTH_EXCEEDED = 0x8220
-EMCY_COMMUNICATION = 0x8100
-EMCY_OVERSPEED = 0x8400            # CiA 402: velocity (speed controller) error
-EMCY_DEVICE_SPECIFIC = 0xFF00
-
-QUICK_STOP_IMMEDIATE = 0            # 605Ah: disable drive function at once
-QUICK_STOP_STAY = range(5, 9)       # 605Ah 5..8: stay in QUICK STOP ACTIVE
 
 
 class NmtState(enum.Enum):
@@ -129,8 +129,10 @@ def _error_register_bits(code: int) -> int:
 
 
 def gear_fraction(gear_ratio: float) -> tuple[int, int]:
-    """6091h (motor revolutions, shaft revolutions) for a gear ratio given as a float."""
-    f = Fraction(gear_ratio).limit_denominator(10000)
+    """6091h (motor revolutions, shaft revolutions) for a gear ratio given as a float: the
+    closest fraction whose terms fit UNSIGNED32."""
+    limit = 0xFFFFFFFF
+    f = Fraction(gear_ratio).limit_denominator(max(1, int(limit / max(gear_ratio, 1.0))))
     return f.numerator, f.denominator
 
 

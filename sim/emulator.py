@@ -71,6 +71,8 @@ class EmulatorStats:
     last_reply_s: float = 0.0     # realtime: SYNC reception -> last TPDO handed to the bus
     max_reply_s: float = 0.0
     max_cycle_bits: int = 0       # bits of the busiest SYNC-to-SYNC interval
+    hook_errors: int = 0          # fault-hook commands that raised (logged)
+    emulated_s: float = 0.0       # lockstep: sum of the Ts the plant advanced by
     started_s: float = 0.0
     stopped_s: float = 0.0
     period_s: float = 0.0
@@ -79,9 +81,9 @@ class EmulatorStats:
     _cycle_bits: int = field(default=0, repr=False)
 
     def elapsed_s(self) -> float:
-        """Lockstep: SYNCs x Ts (emulated time); realtime: wall time since start."""
+        """Lockstep: emulated time (the Ts of every SYNC); realtime: wall time since start."""
         if self.lockstep:
-            return self.syncs * self.period_s
+            return self.emulated_s
         end = self.stopped_s or time.monotonic()
         return max(0.0, end - self.started_s)
 
@@ -128,7 +130,8 @@ class DriveEmulator:
                  period_s: float = 0.002, start_position_m=None,
                  encoder_offset_counts: tuple[int, int, int] = DEFAULT_ENCODER_OFFSETS,
                  parameters: Mapping[int, Mapping[tuple[int, int], int]] | None = None,
-                 boot_time_s: float = 0.02, wire_time: bool | None = None, reply_delay_s: float | None = None):
+                 boot_time_s: float = 0.02, wire_time: bool | None = None, reply_delay_s: float | None = None,
+                 bitrate: int | None = None):
         self.config = config
         self.bus = bus
         self.timing = timing or config.emulator.timing
@@ -173,12 +176,13 @@ class DriveEmulator:
             raise ConfigError("DriveEmulator", "parameters", f"node(s) {sorted(unknown)} are not drives; node_ids = {dc.node_ids}")
         unit_Nm = 1e-3 if dc.rated_torque_unit == "mNm" else 1e-6
 
-        self.stats = EmulatorStats(period_s=period_s, lockstep=self.lockstep, bitrate=config.bus.bitrate)
+        self.bitrate = bitrate or config.bus.bitrate
+        self.stats = EmulatorStats(period_s=period_s, lockstep=self.lockstep, bitrate=self.bitrate)
         self._pool = _Pool(self.stats)
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
         self._scheduled: list[tuple[int, int, Callable]] = []
         self._seq = 0
-        self.faults = FaultHooks(self._submit)
+        self.faults = FaultHooks(self._submit, dc.node_ids)
         self.drives: list[Drive] = []
         self._by_node: dict[int, Drive] = {}
         for i, node in enumerate(dc.node_ids):
@@ -204,7 +208,7 @@ class DriveEmulator:
         self.sync_count = 0
         self._dispatch: dict[int, list] = {}
         self._layout_dirty = True
-        self._wire = WireModel(config.bus.bitrate) if self.wire_time else None
+        self._wire = WireModel(self.bitrate) if self.wire_time else None
         self._timed: list[tuple[float, int, str, can.Message]] = []      # (release_t, seq, direction, msg)
         self._cycled: list[tuple[int, int, str, can.Message]] = []        # (release after SYNC n, seq, direction, msg)
         self._flood: tuple[int, int, int, can.Message] | None = None     # (per_sync, syncs left, _, msg)
@@ -288,8 +292,12 @@ class DriveEmulator:
                             "length_errors": d.length_errors, "sdo_requests": d.sdo_requests,
                             "sdo_aborts": d.sdo_aborts} for d in self.drives}
 
-    def _submit(self, at_sync: int | None, fn: Callable) -> None:
+    def submit(self, at_sync: int | None, fn: Callable) -> None:
+        """Run ``fn(emulator, t)`` in the emulator thread: before the next frame it handles, or
+        (``at_sync=n``) just before it processes the n-th SYNC. The fault hooks use this."""
         self._commands.put((at_sync, fn))
+
+    _submit = submit
 
     def start_flood(self, cob_id: int, per_sync: int, syncs: int, dlc: int) -> None:
         msg = can.Message(arbitration_id=cob_id, data=bytearray((0xA5 ^ k) & 0xFF for k in range(dlc)), is_extended_id=False)
@@ -322,12 +330,19 @@ class DriveEmulator:
                 return
             if at_sync is None or at_sync <= self.sync_count:
                 self._event_t = now
-                fn(self, now)
+                self._run_hook(fn, now)
                 self._apply_outputs(now)
             else:
                 self._seq += 1
                 self._scheduled.append((at_sync, self._seq, fn))
                 self._scheduled.sort(key=lambda e: (e[0], e[1]))
+
+    def _run_hook(self, fn: Callable, t: float) -> None:
+        try:
+            fn(self, t)
+        except Exception:  # noqa: BLE001 - a bad hook must not stop the drives
+            self.stats.hook_errors += 1
+            log.exception("emulator: fault hook failed (ignored)")
 
     def _next_deadline(self) -> float | None:
         ds = [d.next_deadline() for d in self.drives]
@@ -445,7 +460,7 @@ class DriveEmulator:
         self._sync_rx_t = t
         while self._scheduled and self._scheduled[0][0] <= self.sync_count:
             _, _, fn = self._scheduled.pop(0)
-            fn(self, t)
+            self._run_hook(fn, t)
         if self._layout_dirty:
             self._rebuild_dispatch()
         if self._flood is not None:
@@ -459,6 +474,7 @@ class DriveEmulator:
             self._apply_outputs(t)
             self.plant.step(self._torque, ts)
             self.time_s += ts
+            st.emulated_s += ts
         else:
             self._advance_to(t)
         # 2. sample and send TPDOs, then RPDOs of the last cycle become active
@@ -623,7 +639,7 @@ def run_emulator_process(config: Config, interface: str | None = None, channel: 
             previous[sig] = signal.signal(sig, lambda signum, frame: stop.set())
     emu = None
     try:
-        emu = DriveEmulator(config, bus, timing=timing, period_s=period_s)
+        emu = DriveEmulator(config, bus, timing=timing, period_s=period_s, bitrate=(bus_kwargs or {}).get("bitrate"))
         emu.start()
         if status:
             status(f"emulating CiA 402 drives {', '.join(map(str, config.drives.node_ids))} on {interface}:{channel} "

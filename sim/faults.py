@@ -4,7 +4,8 @@ Every call only queues a command; the emulator's thread applies it before it han
 received frame (or, with ``at_sync=n``, just before it processes the n-th SYNC, counted from 1
 since start), so in lockstep the effect is tied to an exact cycle. Frame rules (``drop``,
 ``delay``) filter frames by COB-ID, node, kind and direction, for a number of frames and with a
-seeded probability.
+seeded probability. An ``in`` rule acts on the emulator's one receiver: all three drives miss
+(or get late) the frame; frames addressed to one node (SDO, RPDO, NMT) concern that node only.
 """
 from __future__ import annotations
 
@@ -108,10 +109,18 @@ Command = Callable[[object, float], None]   # fn(emulator, t)
 class FaultHooks:
     """Fault injection API of one :class:`~sim.emulator.DriveEmulator` (thread-safe)."""
 
-    def __init__(self, submit: Callable[[int | None, Command], None]):
-        self._submit = submit
+    def __init__(self, submit: Callable[[int | None, Command], None], node_ids: Iterable[int]):
+        self._submit_command = submit
+        self._nodes = frozenset(node_ids)
         self._lock = threading.Lock()
         self.rules: list[FrameRule] = []     # read by the emulator thread under its own copy
+
+    def _submit(self, at_sync: int | None, fn: Command, node: int | None = None) -> None:
+        if node is not None and node not in self._nodes:
+            raise ValueError(f"node {node} is not an emulated drive (node_ids = {sorted(self._nodes)})")
+        if at_sync is not None and at_sync < 1:
+            raise ValueError(f"at_sync counts SYNCs from 1, got {at_sync}")
+        self._submit_command(at_sync, fn)
 
     # ----- frame rules ---------------------------------------------------------------------------
     def _add(self, rule: FrameRule, at_sync: int | None) -> FrameRule:
@@ -161,21 +170,21 @@ class FaultHooks:
         reset fails until :meth:`clear_fault`."""
         if not 0 < code <= 0xFFFF:
             raise ValueError(f"error code must be 0x0001..0xFFFF, got {code:#x}")
-        self._submit(at_sync, lambda emu, t: emu.drive(node).inject_fault(t, code, emcy=emcy, persistent=persistent))
+        self._submit(at_sync, lambda emu, t: emu.drive(node).inject_fault(t, code, emcy=emcy, persistent=persistent), node)
 
     def clear_fault(self, node: int, at_sync: int | None = None) -> None:
         """End the cause of a persistent fault (the master's fault reset then succeeds)."""
-        self._submit(at_sync, lambda emu, t: emu.drive(node).clear_persistent_fault())
+        self._submit(at_sync, lambda emu, t: emu.drive(node).clear_persistent_fault(), node)
 
     def stop_heartbeat(self, node: int, stopped: bool = True, at_sync: int | None = None) -> None:
         """Suppress (or resume) the drive's heartbeat production."""
         def apply(emu, t):
             emu.drive(node).heartbeat_suppressed = stopped
-        self._submit(at_sync, apply)
+        self._submit(at_sync, apply, node)
 
     def freeze_encoder(self, node: int, frozen: bool = True, at_sync: int | None = None) -> None:
         """6064h stays at its last value and 606Ch reads 0 (a stuck encoder), or resume."""
-        self._submit(at_sync, lambda emu, t: emu.drive(node).freeze_encoder(frozen))
+        self._submit(at_sync, lambda emu, t: emu.drive(node).freeze_encoder(frozen), node)
 
     def encoder_jump(self, node: int, counts: int, *, cycles: int | None = 1, at_sync: int | None = None) -> None:
         """Add ``counts`` to 6064h for ``cycles`` SYNCs (None: from now on, an encoder slip)."""
@@ -183,11 +192,11 @@ class FaultHooks:
             d = emu.drive(node)
             d.encoder_jump_counts = int(counts)
             d.encoder_jump_cycles = None if cycles is None else int(cycles)
-        self._submit(at_sync, apply)
+        self._submit(at_sync, apply, node)
 
     def quick_stop(self, node: int, at_sync: int | None = None) -> None:
         """The drive leaves Operation Enabled by itself (internal quick stop, 605Ah applies)."""
-        self._submit(at_sync, lambda emu, t: emu.drive(node).quick_stop_now(t))
+        self._submit(at_sync, lambda emu, t: emu.drive(node).quick_stop_now(t), node)
 
     # ----- garbage on the bus --------------------------------------------------------------------
     def wrong_dlc(self, node: int, *, tpdo: int = 1, dlc: int = 2, count: int = 1, at_sync: int | None = None) -> None:
@@ -197,7 +206,7 @@ class FaultHooks:
 
         def apply(emu, t):
             emu.drive(node).wrong_dlc[tpdo] = (dlc, count)
-        self._submit(at_sync, apply)
+        self._submit(at_sync, apply, node)
 
     def flood(self, cob_id: int = 0x050, *, frames_per_sync: int = 8, syncs: int = 1, dlc: int = 8,
               at_sync: int | None = None) -> None:

@@ -708,3 +708,34 @@ def test_lockstep_is_deterministic(cfg):
     a, pa = run()
     b, pb = run()
     assert a == b and np.array_equal(pa, pb)
+
+
+def test_gear_uNm_rated_torque_and_polarity(cfg):
+    drives = dataclasses.replace(cfg.drives, gear_ratio=3.7, rated_torque=512871, rated_torque_unit="uNm")
+    g_cfg = dataclasses.replace(cfg, drives=drives)
+    cl = Client(g_cfg)
+    try:
+        assert struct.unpack_from("<I", cl.read(1, 0x6091, 1), 4)[0] == 37
+        assert struct.unpack_from("<I", cl.read(1, 0x6091, 2), 4)[0] == 10
+        assert struct.unpack_from("<I", cl.read(1, 0x6076, 0), 4)[0] == 512871
+        cl.bring_up(slope=FAST_SLOPE)
+        assert cl.write(2, 0x607E, 0, 0xC0, "B") == 0             # position and velocity negated
+        assert cl.write(2, 0x607E, 0, 0x01, "B") == ABORT_VALUE_RANGE
+        enable(cl)
+        for n in NODES:
+            cl.brake(n, False)
+        cpr = drives.encoder_increments_per_rev
+        for _ in range(20):
+            for n in NODES:
+                cl.rpdo1(n, 0x0F, 100)
+            frames = cl.cycle()
+            snap = cl.emu.snapshot()
+            for i, n in enumerate(NODES):
+                sign = -1 if n == 2 else 1
+                theta, omega = snap["motor_angle_rad"][i], snap["motor_speed_rad_s"][i]
+                counts = math.floor(theta * 3.7 * cpr / (2 * math.pi)) + DEFAULT_ENCODER_OFFSETS[i]
+                assert tpdo1(frames, n)[1] == sign * counts
+                assert struct.unpack("<i", frames[0x280 + n])[0] == sign * round(omega * 3.7 * cpr / (2 * math.pi))
+        assert snap["torque_Nm"] == pytest.approx([0.1 * 0.512871 * 3.7] * 3)
+    finally:
+        cl.close()

@@ -45,6 +45,16 @@ def test_frame_kinds_and_nodes():
         FrameRule("delay")
 
 
+def test_hooks_refuse_unknown_nodes_at_the_call(client):
+    with pytest.raises(ValueError, match="node 9"):
+        client.emu.faults.fault(9)
+    with pytest.raises(ValueError):
+        client.emu.faults.freeze_encoder(0)
+    with pytest.raises(ValueError):
+        client.emu.faults.quick_stop(1, at_sync=0)
+    assert statusword(client.cycle(), 1) == SOD and client.emu.stats.hook_errors == 0
+
+
 def test_drop_a_count_of_one_drives_tpdo(client):
     cl = client
     rule = cl.emu.faults.drop(kind="tpdo1", node=2, count=3)
