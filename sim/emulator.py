@@ -211,7 +211,7 @@ class DriveEmulator:
         self._wire = WireModel(self.bitrate) if self.wire_time else None
         self._timed: list[tuple[float, int, str, can.Message]] = []      # (release_t, seq, direction, msg)
         self._cycled: list[tuple[int, int, str, can.Message]] = []        # (release after SYNC n, seq, direction, msg)
-        self._flood: tuple[int, int, int, can.Message] | None = None     # (per_sync, syncs left, _, msg)
+        self._flood: tuple[int, int, can.Message] | None = None          # (frames per SYNC, SYNCs left, frame)
         self._event_t = 0.0
         self._in_sync = False
         self._sync_rx_t = 0.0
@@ -301,7 +301,7 @@ class DriveEmulator:
 
     def start_flood(self, cob_id: int, per_sync: int, syncs: int, dlc: int) -> None:
         msg = can.Message(arbitration_id=cob_id, data=bytearray((0xA5 ^ k) & 0xFF for k in range(dlc)), is_extended_id=False)
-        self._flood = (per_sync, syncs, 0, msg)
+        self._flood = (per_sync, syncs, msg)
 
     # ===== thread ===============================================================================
     def _run(self) -> None:
@@ -464,10 +464,10 @@ class DriveEmulator:
         if self._layout_dirty:
             self._rebuild_dispatch()
         if self._flood is not None:
-            per_sync, left, _, fmsg = self._flood
+            per_sync, left, fmsg = self._flood
             for _ in range(per_sync):
                 self._send(fmsg)
-            self._flood = (per_sync, left - 1, 0, fmsg) if left > 1 else None
+            self._flood = (per_sync, left - 1, fmsg) if left > 1 else None
         # 1. plant: lockstep exactly one Ts with the torque active since the last SYNC
         if self.lockstep:
             ts = self._cycle_period()
