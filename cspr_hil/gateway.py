@@ -190,7 +190,7 @@ class Gateway:
     HOLD_DAMPING_1_S = 8.0
 
     def __init__(self, cfg: Config, scenario: ScenarioConfig, controller: ControllerConfig, network: DriveNetwork, *,
-                 lockstep: bool, telemetry=None, duration_s: float | None = None, lockstep_timeout_s: float = 0.2,
+                 lockstep: bool, telemetry=None, duration_s: float | None = None, lockstep_timeout_s: float = 0.05,
                  realtime_options: dict | None = None, clock=None, on_event=None):
         self.cfg, self.cc, self.net = cfg, controller, network
         self.lockstep = lockstep

@@ -59,7 +59,7 @@ def run_session(cfg: Config, scenario: ScenarioConfig, controller: ControllerCon
                 duration_s: float | None = None, can_log: str | None = None,
                 telemetry_factory: Callable | None = None, inject: Callable | None = None,
                 emulator_kwargs: dict | None = None, realtime_options: dict | None = None,
-                clock=None, on_event=None, configure: Callable | None = None, lockstep_timeout_s: float = 0.2,
+                clock=None, on_event=None, configure: Callable | None = None, lockstep_timeout_s: float = 0.05,
                 wrap_bus: Callable | None = None) -> SessionOutput:
     """Run one scenario through the gateway. ``bus`` None: a private virtual channel with the
     built-in emulator. ``inject(emulator)`` is called once the drives have booted (fault hooks);

@@ -179,7 +179,7 @@ def test_slack_cable_stops(cfg):
     def inject(emu):
         def lift(e, t):
             e.plant.set_external_force([0.0, 0.0, 60.0])
-        emu._submit(INJECT_SYNC, lift)
+        emu.submit(INJECT_SYNC, lift)
     out = run(cfg, inject=inject)
     assert "slack" in out.result.metrics["stop_reason"]
     assert out.emulator_final["brakes"].all()
@@ -262,7 +262,7 @@ def test_tension_outside_bounds_stops(cfg):
 
 def test_position_outside_workspace_stops(cfg):
     def inject(emu):
-        emu._submit(INJECT_SYNC, lambda e, t: e.plant.set_external_force([0.0, 25.0, 0.0]))
+        emu.submit(INJECT_SYNC, lambda e, t: e.plant.set_external_force([0.0, 25.0, 0.0]))
     def configure(gw):
         gw.supervisor._hi = gw.supervisor._hi.copy(); gw.supervisor._hi[1] = 0.45
     out = run(cfg, inject=inject, configure=configure)
