@@ -188,6 +188,30 @@ def cmd_emulate(args) -> int:
     return 0
 
 
+def cmd_replay(args) -> int:
+    from .replay import replay  # noqa: PLC0415
+
+    cfg = _load(args)
+    sc = cfg.scenario(args.scenario)
+    cc = _selected_controller(cfg, args)
+    r = replay(cfg, sc, cc, args.file)
+    log = r.gateway.log
+    out = {"file": str(args.file), "frames": r.frames, "cycles": log.count, "stop_reason": r.gateway.stop_reason,
+           "gateway_frames_sent": r.bus.sent, "gateway_frames_matching_log": r.bus.matched,
+           "gateway_frames_differing": len(r.bus.mismatched), "gateway_frames_not_in_log": r.bus.unmatched,
+           "first_differences": [f"log[{i}]: sent {a}, recorded {b}" for i, a, b in r.bus.mismatched[:5]]}
+    if args.out:
+        log.save_npz(args.out)
+        out["feedback_npz"] = str(args.out)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        _print_table(f"cspr-hil replay: {args.file}", {k: v for k, v in out.items() if not isinstance(v, list)})
+        for d in out["first_differences"]:
+            print("  " + d)
+    return 0 if not r.bus.mismatched and not r.bus.unmatched else 4
+
+
 def cmd_view(args) -> int:
     from .telemetry import view_recording  # noqa: PLC0415
 
@@ -263,6 +287,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--status-interval", type=float, default=0.0, help="print counters every this many s (0: never)")
     p.add_argument("--config", metavar="DIR", default=None)
     p.set_defaults(fn=cmd_emulate)
+
+    p = sub.add_parser("replay", help="play a recorded CAN log back into the gateway's decoders (offline)")
+    p.add_argument("file", help="CAN log written by run --can-log (or any python-can log of such a run)")
+    p.add_argument("--scenario", required=True, help="the scenario of the recorded run")
+    _controller_args(p)
+    p.add_argument("--rate", type=float, default=None)
+    p.add_argument("--out", default=None, help="write the re-decoded per-cycle feedback (NPZ)")
+    _common(p)
+    p.set_defaults(fn=cmd_replay)
 
     p = sub.add_parser("view", help="open a .rrd recording in the rerun viewer")
     p.add_argument("file")
