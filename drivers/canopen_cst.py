@@ -24,7 +24,9 @@ Rules (documented choices):
 - ``late_rpdo``: write_torques() called at or after the next SYNC time (start_cycle's
   ``next_sync_s``, default the SYNC send time + period_s): that RPDO1 acts one SYNC late.
 - Drive heartbeat lost: no heartbeat for HEARTBEAT_TIMEOUT_FACTOR x 1017h + 2 periods (the
-  network only reads the bus inside start_cycle/wait_feedback, so reception may lag a cycle).
+  network only reads the bus inside start_cycle/wait_feedback, so reception may lag a cycle),
+  both on the clock and in cycles (timeout / period_s SYNCs): a loop running slower than
+  real time (lockstep emulation, whose drives count time in SYNCs) does not see a false loss.
 - Torque: drum N m -> per mille of 6076h (x gear), rounded to nearest (halves away from
   zero), saturated to +-6072h (and INT16). A non-finite command holds the drive's previous per mille value and is a
   ``bad-command`` fault.
@@ -160,6 +162,7 @@ class Cia402CstNetwork(DriveNetwork):
         self._jump_counts_per_cycle = PLAUSIBLE_SPEED_FACTOR * max_counts_s * self.period_s
         self._max_speed_rad_s = PLAUSIBLE_SPEED_FACTOR * cfg.max_motor_speed_rpm * 2.0 * math.pi / 60.0 / cfg.gear_ratio
         self.hb_timeout_s = HEARTBEAT_TIMEOUT_FACTOR * cfg.heartbeat_producer_ms / 1000.0 + 2.0 * self.period_s
+        self.hb_timeout_cycles = math.ceil(self.hb_timeout_s / self.period_s)
         self._gw_hb_period_s = cfg.gateway_heartbeat_ms / 1000.0
         # per-drive cyclic state
         self.zero_counts = [0, 0, 0]
@@ -173,6 +176,7 @@ class Cia402CstNetwork(DriveNetwork):
         self._missed = [0, 0, 0]
         self._missing_counted = False
         self._hb_last_s = [0.0, 0.0, 0.0]
+        self._hb_cycle = [0, 0, 0]
         self._hb_state = [-1, -1, -1]
         self._hb_lost = [False, False, False]
         self._hb_reported = [c.HB_OPERATIONAL] * 3
@@ -384,12 +388,14 @@ class Cia402CstNetwork(DriveNetwork):
             due = self._gw_hb_due_s + self._gw_hb_period_s
             self._gw_hb_due_s = due if due > now else now + self._gw_hb_period_s
         for i in range(3):
-            if not self._hb_lost[i] and now - self._hb_last_s[i] > self.hb_timeout_s:
+            if (not self._hb_lost[i] and now - self._hb_last_s[i] > self.hb_timeout_s
+                    and self.cycle - self._hb_cycle[i] > self.hb_timeout_cycles):
                 self._hb_lost[i] = True
                 self.counters["heartbeat_lost"] += 1
                 n = self.node_ids[i]
                 self._report(n, HEARTBEAT_LOST, 0,
-                             f"node {n}: no heartbeat for {(now - self._hb_last_s[i]) * 1e3:.0f} ms (1017h = "
+                             f"node {n}: no heartbeat for {(now - self._hb_last_s[i]) * 1e3:.0f} ms and "
+                             f"{self.cycle - self._hb_cycle[i]} cycles (1017h = "
                              f"{self.cfg.heartbeat_producer_ms} ms): the drive is off the bus, reset or lost power; "
                              f"stop and check its supply and cable", now)
 
@@ -647,6 +653,7 @@ class Cia402CstNetwork(DriveNetwork):
             return
         st = data[0] & 0x7F
         self._hb_last_s[i] = now
+        self._hb_cycle[i] = self.cycle
         self._hb_state[i] = st
         self._hb_lost[i] = False
         if self._phase != _CYCLIC:

@@ -182,10 +182,18 @@ def test_statusword_fault_with_and_without_emcy():
         assert r.net.poll_faults() == []
 
 
-def test_drive_heartbeat_loss_and_reboot():
+def test_drive_heartbeat_loss_needs_time_and_cycles_and_reboot_is_seen():
     with live_rig() as r:
+        r.drives.stop_heartbeats()
+        r.peer.heartbeat(1)
+        r.peer.heartbeat(2)
+        r.peer.heartbeat(3)
         scripted_cycle(r)
-        r.clock.offset_s += 0.2                          # > 1.5 x 50 ms + 2 periods
+        assert r.net.hb_timeout_cycles == 40                           # (1.5 x 50 ms + 2 x 2 ms) / 2 ms
+        r.clock.offset_s += 0.2                                        # the clock says lost ...
+        for _ in range(39):
+            scripted_cycle(r)
+        assert r.net.poll_faults() == []                               # ... but only 40 SYNCs went by
         scripted_cycle(r)
         faults = r.net.poll_faults()
         assert sorted(f.node_id for f in faults if f.kind == "heartbeat-lost") == [1, 2, 3]
@@ -365,3 +373,15 @@ def test_infinite_deadlines_are_accepted():
         assert r.net.wait_feedback(math.inf)
         r.net.write_torques(np.zeros(3))
         assert r.net.counters["late_rpdo"] == 0
+
+
+def test_slow_loop_in_cycles_but_not_in_time_is_no_heartbeat_loss():
+    with live_rig() as r:
+        r.drives.stop_heartbeats()
+        r.peer.heartbeat(1)
+        r.peer.heartbeat(2)
+        r.peer.heartbeat(3)
+        for _ in range(60):                                            # 60 SYNCs in far less than 79 ms
+            scripted_cycle(r)
+            r.clock.offset_s -= 0.002                                  # (a lockstep run slower than real time)
+        assert [f for f in r.net.poll_faults() if f.kind == "heartbeat-lost"] == []
