@@ -243,6 +243,7 @@ class Gateway:
         self.missed_deadlines = 0
         self._sched = None
         self._k_stop = None
+        self._feedback_us = 0.0
 
     # ----- events --------------------------------------------------------------------------
     def _event(self, text: str, level: str = "INFO") -> None:
@@ -301,11 +302,14 @@ class Gateway:
         if self._sched is not None:
             lateness = self._sched.wait_next()
             t0 = self._sched.deadline_s
+            s0 = time.perf_counter_ns()
             net.start_cycle(t0 + self.Ts)
             ok = net.wait_feedback(t0 + self._fb_timeout)
         else:
+            s0 = time.perf_counter_ns()
             net.start_cycle(math.inf)            # nothing is late in lockstep: SYNC waits for us
             ok = net.wait_feedback(time.monotonic() + self.lockstep_timeout_s)
+        self._feedback_us = (time.perf_counter_ns() - s0) / 1e3
         return lateness, ok
 
     def _end_cycle(self, k: int, p, v, tension, torque, step_us: float, status: int, lateness: float, t_compute0: int) -> None:
@@ -324,14 +328,15 @@ class Gateway:
         log.feedback_timeouts[k] = self.feedback_timeouts
         st = self.net.states
         log.drive_state[k, 0], log.drive_state[k, 1], log.drive_state[k, 2] = STATE_CODE[st[0]], STATE_CODE[st[1]], STATE_CODE[st[2]]
+        # compute: from the cycle's feedback being complete to the RPDOs sent (FK, MPC, Eq. 22,
+        # supervisor, frames); feedback: SYNC to the last sample (bus + drives, not ours)
+        log.compute_us[k] = (time.perf_counter_ns() - t_compute0) / 1e3
+        log.feedback_us[k] = self._feedback_us
         if self._sched is not None:
             self._sched.end_compute()
             self.missed_deadlines = self._sched.missed_deadlines
             j = min(self._sched.recorded, self._sched.capacity) - 1
-            log.compute_us[k] = self._sched.compute_s[j] * 1e6 if j >= 0 else 0.0
             log.slack_us[k] = self._sched.slack_s[j] * 1e6 if j >= 0 else 0.0
-        else:
-            log.compute_us[k] = (time.perf_counter_ns() - t_compute0) / 1e3
         log.missed_deadlines[k] = self.missed_deadlines
         log.count = k + 1
         if self.telemetry is not None:
@@ -597,6 +602,8 @@ class Gateway:
             m.update({"lateness_median_us": float(np.median(lat)), "lateness_p99_us": float(np.percentile(lat, 99)),
                       "lateness_max_us": float(lat.max()), "compute_median_us": float(np.median(comp)),
                       "compute_p99_us": float(np.percentile(comp, 99)), "compute_max_us": float(comp.max()),
+                      "feedback_median_us": float(np.median(log.feedback_us[:n])),
+                      "feedback_p99_us": float(np.percentile(log.feedback_us[:n], 99)),
                       "slack_p1_us": float(np.percentile(log.slack_us[:n], 1)) if self._sched else None})
         m["drive_counters"] = dict(getattr(self.net, "counters", {}))
         m["supervisor"] = dict(self.supervisor.counts)

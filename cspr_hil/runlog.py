@@ -29,6 +29,7 @@ class RunLog:
     # gateway-only (zeros offline)
     lateness_us: np.ndarray = field(init=False)
     compute_us: np.ndarray = field(init=False)
+    feedback_us: np.ndarray = field(init=False)        # SYNC sent -> last feedback sample in
     slack_us: np.ndarray = field(init=False)
     missed_deadlines: np.ndarray = field(init=False)   # running count
     feedback_timeouts: np.ndarray = field(init=False)  # running count
@@ -51,6 +52,7 @@ class RunLog:
         self.qp_status = np.zeros(n, dtype=np.int32)
         self.lateness_us = np.zeros(n)
         self.compute_us = np.zeros(n)
+        self.feedback_us = np.zeros(n)
         self.slack_us = np.zeros(n)
         self.missed_deadlines = np.zeros(n, dtype=np.int64)
         self.feedback_timeouts = np.zeros(n, dtype=np.int64)
@@ -58,7 +60,7 @@ class RunLog:
 
     ARRAYS = ("t_s", "position_m", "velocity_m_s", "reference_m", "tension_cmd_N", "tension_actual_N",
               "torque_cmd_Nm", "motor_angle_rad", "motor_speed_rad_s", "mpc_step_us", "qp_status",
-              "lateness_us", "compute_us", "slack_us", "missed_deadlines", "feedback_timeouts", "drive_state")
+              "lateness_us", "compute_us", "feedback_us", "slack_us", "missed_deadlines", "feedback_timeouts", "drive_state")
 
     def view(self, name: str) -> np.ndarray:
         """The published rows of one array (no copy)."""
