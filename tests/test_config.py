@@ -23,7 +23,7 @@ BAD = [
     ("controllers/mpc-ei.toml", r"control_horizon = 1", "control_horizon = 61", "control_horizon"),  # N_c > N_p
     ("controllers/mpc-ei.toml", r"solver = \"piqp\"", "solver = \"cvxpy\"", "solver"),
     ("drives.toml", r"node_ids = .*", "node_ids = [1, 2, 2]", "node_ids"),                         # duplicate ids
-    ("drives.toml", r"heartbeat_consumer_ms = 100", "heartbeat_consumer_ms = 10", "heartbeat_consumer_ms"),
+    ("drives.toml", r"heartbeat_consumer_ms = \d+", "heartbeat_consumer_ms = 10", "heartbeat_consumer_ms"),
     ("bus.toml", r"interface = \"virtual\"", "interface = \"carrier-pigeon\"", "interface"),        # unknown interface
     ("bus.toml", r"bitrate = 1000000", "bitrate = 5000000", "bitrate"),
     ("rig.toml", r"\[load\]", "[load", ""),                                                        # unreadable TOML
