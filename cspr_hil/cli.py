@@ -113,7 +113,40 @@ def cmd_bench(args) -> int:
     from .bench import bench_mpc, compare_solvers  # noqa: PLC0415
 
     cfg = _load(args)
+    if args.realtime or args.soak:
+        from .bench_realtime import realtime_matrix, realtime_run  # noqa: PLC0415
+
+        if args.soak:
+            import tempfile  # noqa: PLC0415
+
+            with tempfile.TemporaryDirectory() as d:
+                rows = [realtime_run(cfg, 500.0, args.soak, telemetry_file=Path(d) / "soak.rrd", rss_every_s=10.0)]
+        else:
+            rows = realtime_matrix(cfg, args.seconds)
+        if args.json:
+            print(json.dumps(rows))
+        else:
+            for r in rows:
+                _print_table(f"{r['mode']} {r['rate_hz']:.0f} Hz {r['seconds']:.0f} s wire_time={r['wire_time']} telemetry={r['telemetry']}",
+                             {k: v for k, v in r.items() if not isinstance(v, (dict, list))})
+        return 0
     out = bench_mpc(cfg, args.scenario, args.controller)
+    plus = bench_mpc(cfg, args.scenario, "mpc-ei-plus", repeats=1)
+    out["mpc_ei_plus_step_median_us"] = plus["mpc_step_median_us"]
+    out["mpc_ei_plus_step_p99_us"] = plus["mpc_step_p99_us"]
+    out["mpc_ei_plus_vs_mpc_ei"] = plus["mpc_step_median_us"] / out["mpc_step_median_us"]
+    from drivers.bench import bench_cycle  # noqa: PLC0415
+
+    from .telemetry import bench_publish_cost  # noqa: PLC0415
+
+    drv = bench_cycle(cfg.drives, cfg.controller(args.controller).period_s, 5000, cfg.directory / cfg.emulator.eds_file)
+    out["drivers_cycle_median_us"] = drv["cycle"]["median_us"]
+    out["drivers_cycle_p99_us"] = drv["cycle"]["p99_us"]
+    out["drivers_decode_encode_median_us"] = drv["own_decode_encode_no_bus"]["median_us"]
+    out["canopen_pdo_api_decode_encode_median_us"] = drv["canopen_pdo_api"]["decode_encode_no_bus"]["median_us"]
+    pub = bench_publish_cost(n=3000)
+    out["telemetry_publish_median_us"] = pub["median_us"]
+    out["telemetry_publish_p99_us"] = pub["p99_us"]
     for sc in ("line", "circle"):
         cmp = compare_solvers(cfg, sc, args.controller)
         out[f"piqp_hildreth_max_tension_diff_N_{sc}"] = cmp["max_tension_diff_N"]
@@ -259,6 +292,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks: MPC step (fast vs naive vs Hildreth), real-time factor")
     p.add_argument("--scenario", default="circle")
     p.add_argument("--controller", default="mpc-ei")
+    p.add_argument("--realtime", action="store_true", help="gateway in real time: 500 Hz / 1 kHz, emulator in-process and as its own process, telemetry on/off")
+    p.add_argument("--seconds", type=float, default=60.0, help="length of each --realtime run")
+    p.add_argument("--soak", type=float, default=0.0, metavar="S", help="one 500 Hz real-time run of S seconds recording telemetry, RSS sampled")
     _common(p)
     p.set_defaults(fn=cmd_bench)
     p = sub.add_parser("run", help="the gateway over CAN (default: built-in emulator on a virtual bus, real time)")
