@@ -309,6 +309,9 @@ class Plant:
         """Advance by dt with the drum torques held (ZOH), RK4 at ``substeps`` sub-steps."""
         torque = np.asarray(torque_Nm, dtype=float)
         self.torque_Nm[:] = torque
+        if self._held_by_brakes():
+            self.time_s += dt_s          # three locked drums, three taut cables: nothing moves
+            return
         h = dt_s / self.substeps
         tq = (float(torque[0]), float(torque[1]), float(torque[2]))
         for _ in range(self.substeps):
@@ -335,6 +338,23 @@ class Plant:
                         continue
                 self._on_manifold = False
         self._update_tension(tq)
+
+    def _held_by_brakes(self) -> bool:
+        """All three brakes engaged with taut cables pulling: the load is rigidly held (three
+        cables fix its three degrees of freedom); the tensions are the static ones."""
+        if not (self._any_brake and self.brakes.all()) or np.any(self.external_force_N):
+            return False
+        _, V, phi = self._gap(self.x)
+        if np.any(np.abs(phi) > 1e-6):
+            return False
+        T = np.linalg.solve(V, self.m * self.g)
+        if np.any(T <= 0.0):
+            return False
+        self.x[3:6] = 0.0
+        self.x[9:12] = 0.0
+        self.tension_N[:] = T
+        self.slack[:] = False
+        return True
 
     def _constrain_motors(self):
         """Taut cables: theta and theta_dot follow from p, p_dot (Eq. 3, Eq. 5)."""
