@@ -358,7 +358,7 @@ class Gateway:
         except BaseException:
             self._shutdown_network()
             raise
-        self._fb_timeout = min(self.cfg.drives.feedback_timeout_s, 0.7 * self.Ts)
+        self._fb_timeout = min(self.cfg.drives.feedback_timeout_s, 0.75 * self.Ts)
         rt = None
         with _Signals() as sig:
             try:
