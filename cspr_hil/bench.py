@@ -24,11 +24,7 @@ class NaiveMpcEi(MpcEi):
 
     def step(self, k, p, v):
         t0 = time.perf_counter_ns()
-        chi = self.chi
-        chi[0:3] = v - self.prev_vp[0:3]
-        chi[3:6] = p - self.prev_vp[3:6]
-        chi[6:9] = p
-        self.prev_vp[0:3], self.prev_vp[3:6] = v, p
+        chi = self.measure(p, v)
         Gp = self.input_gain(p)
         B = self.B0 @ Gp                                   # B(p), Eq. 15
         F, Phi = prediction_matrices(self.A, B, self.C, self.Np, self.Nc)   # Eq. 17

@@ -213,14 +213,19 @@ class MpcEi(_TensionMpc):
         self.t_fb[:] = np.asarray(tension_N) - tff0
         self.d_t_fb_last[:] = 0.0
 
-    def step(self, k: int, p: np.ndarray, v: np.ndarray) -> MpcResult:
-        """One receding-horizon step from the measured p, p_dot at sample k (Eq. 16-21)."""
-        t0 = time.perf_counter_ns()
+    def measure(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Augmented state chi(k) = [Delta chi_d(k); y(k)] from the measured p, p_dot (Eq. 11-13)."""
         chi = self.chi
         chi[0:3] = v - self.prev_vp[0:3]
         chi[3:6] = p - self.prev_vp[3:6]
         chi[6:9] = p
         self.prev_vp[0:3], self.prev_vp[3:6] = v, p
+        return chi
+
+    def step(self, k: int, p: np.ndarray, v: np.ndarray) -> MpcResult:
+        """One receding-horizon step from the measured p, p_dot at sample k (Eq. 16-21)."""
+        t0 = time.perf_counter_ns()
+        chi = self.measure(p, v)
         Gp = self.input_gain(p)
         kk = min(k, self._n - 1)
         if self.cfg.delay_compensation:

@@ -43,6 +43,11 @@ def wait_booted(emu, timeout_s: float = 5.0) -> None:
     raise CsprError(f"emulated drives did not boot within {timeout_s} s")
 
 
+def _emulator_bits(emu) -> int:
+    st = emu.stats
+    return st.bits_in + st.bits_out
+
+
 @dataclass
 class SessionOutput:
     result: GatewayResult
@@ -91,9 +96,12 @@ def run_session(cfg: Config, scenario: ScenarioConfig, controller: ControllerCon
             wait_booted(emu)
             if inject is not None:
                 inject(emu)
-        rec_bus = make_bus(bus_cfg)
-        opened.append(rec_bus)
-        rec = BusRecorder(rec_bus, bus_cfg.bitrate, can_log)
+        # a passive listener only when needed: on the in-process virtual bus every listener
+        # costs a deep copy per frame and a thread woken per frame, both paid by the loop
+        if can_log or not emulate:
+            rec_bus = make_bus(bus_cfg)
+            opened.append(rec_bus)
+            rec = BusRecorder(rec_bus, bus_cfg.bitrate, can_log)
         gw.net = Cia402CstNetwork(wrap_bus(gw_bus) if wrap_bus else gw_bus, cfg.drives, controller.period_s)
         if telemetry_factory is not None:
             tele = telemetry_factory(gw)
@@ -102,9 +110,9 @@ def run_session(cfg: Config, scenario: ScenarioConfig, controller: ControllerCon
                 tele.start()
         if configure is not None:
             configure(gw)
-        bits0 = rec.mark()[0]
+        bits0 = rec.mark()[0] if rec else _emulator_bits(emu)
         result = gw.run()
-        bits = rec.mark()[0] - bits0
+        bits = (rec.mark()[0] if rec else _emulator_bits(emu)) - bits0
     finally:
         if tele is not None:
             try:
