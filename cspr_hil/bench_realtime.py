@@ -104,9 +104,10 @@ def _telemetry_factory(path: Path | None):
 
 def realtime_run(cfg: Config, rate_hz: float, seconds: float, *, mode: str = "in-process", wire_time: bool = False,
                  telemetry_file: Path | None = None, scenario: str = "circle", rss_every_s: float = 0.0,
-                 tmp: Path | None = None) -> dict:
+                 tmp: Path | None = None, position_difference: bool | None = None) -> dict:
     tmp = tmp or Path(tempfile.mkdtemp(prefix="cspr-bench-"))
-    c2 = _config_variant(cfg, tmp, wire_time=wire_time, position_difference=rate_hz > 500)
+    pd = rate_hz > 500 if position_difference is None else position_difference
+    c2 = _config_variant(cfg, tmp, wire_time=wire_time, position_difference=pd)
     cc = c2.controller("mpc-ei").with_period(1.0 / rate_hz)
     rss = []
     stop = threading.Event()
