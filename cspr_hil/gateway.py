@@ -258,7 +258,7 @@ class Gateway:
             self.on_event(t, level, text)
 
     def _t_now(self) -> float:
-        return (self.log.count - self.k0) * self.Ts
+        return self.log.count * self.Ts
 
     # ----- measurement ----------------------------------------------------------------------
     def _measure(self, all_fresh: bool):
@@ -314,7 +314,7 @@ class Gateway:
 
     def _end_cycle(self, k: int, p, v, tension, torque, step_us: float, status: int, lateness: float, t_compute0: int) -> None:
         log = self.log
-        log.t_s[k] = (k - self.k0) * self.Ts
+        log.t_s[k] = k * self.Ts          # the run's own clock: SYNC k; the scenario starts at k0
         log.position_m[k] = p
         log.velocity_m_s[k] = v
         log.tension_cmd_N[k] = tension
@@ -585,7 +585,7 @@ class Gateway:
         end = min(n, k0 + self.traj.n - self.traj.k0) if self.phase is not Phase.ENABLE and k0 else 0
         if self._k_stop is not None:
             end = min(end, self._k_stop)
-        m = {"cycles": n, "scenario_cycles": max(0, end - k0), "stop_reason": self.stop_reason,
+        m = {"cycles": n, "scenario_cycles": max(0, end - k0), "scenario_start_s": k0 * self.Ts, "stop_reason": self.stop_reason,
              "rate_hz": 1.0 / self.Ts, "feedback_timeouts": self.feedback_timeouts,
              "qp_fallbacks": self.qp_fallbacks, "missed_deadlines": self.missed_deadlines,
              "reference_warnings": self.reference_warnings}
