@@ -174,15 +174,19 @@ def test_bus_send_failure_stops_without_escaping(cfg, exc):
 
 
 def test_slack_cable_stops(cfg):
-    """A hand lifts the load (40 N up): the cables go slack for real in the plant, the tension
-    estimated from torque actual minus J alpha + f omega collapses, and the rig stops."""
+    """A hand lifts the load for 0.2 s (60 N up, twice its weight): the cables go slack for real
+    in the plant, the tension estimated from torque actual minus J alpha + f omega collapses, the
+    rig stops. The drums, still pulling, wind the slack in while the load rises; when the hand
+    lets go the load hangs on taut cables again, held by the brakes where the gateway measured it."""
     def inject(emu):
-        def lift(e, t):
-            e.plant.set_external_force([0.0, 0.0, 60.0])
-        emu.submit(INJECT_SYNC, lift)
+        emu.submit(INJECT_SYNC, lambda e, t: e.plant.set_external_force([0.0, 0.0, 60.0]))
+        emu.submit(INJECT_SYNC + 100, lambda e, t: e.plant.set_external_force([0.0, 0.0, 0.0]))
     out = run(cfg, inject=inject)
     assert "slack" in out.result.metrics["stop_reason"]
     assert out.emulator_final["brakes"].all()
+    log = out.result.log
+    assert np.linalg.norm(out.emulator_final["position_m"] - log.position_m[log.count - 1]) < 5e-3
+    assert np.all(out.emulator_final["tension_N"] > 0)             # hanging on its cables again
 
 
 def test_garbage_rejected_and_counted(cfg, lossless):
