@@ -1,11 +1,12 @@
 """Live telemetry of a run in rerun (rerun-sdk 0.41).
 
 The control cycle writes row ``k`` of a :class:`~cspr_hil.runlog.RunLog` and calls
-:meth:`Telemetry.publish` (one attribute store: no lock, no allocation, no I/O). A thread of
-this module wakes every ``tick_s``, reads the new rows from the RunLog and sends them with
+:meth:`Telemetry.publish` (one int64 store in shared memory: no lock, no allocation, no I/O).
+Everything else runs in a child process (:mod:`cspr_hil.telemetry_worker`), which reads the
+rows from the RunLog in shared memory every ``tick_s`` and sends them with
 ``rr.send_columns``: time series at control rate (one sample per cycle), 3D scene at
 ``rate_3d_hz``. If it falls more than ``max_lag_rows`` behind, the oldest rows are skipped and
-counted as dropped; the cycle never waits for it.
+counted as dropped; the cycle never waits for it, and holds no GIL for it.
 
 Entity tree: ``world/`` (anchors, cables, load, reference path, trace, reference point,
 workspace), ``tension/``, ``torque/``, ``position/``, ``reference/``, ``velocity/``,
@@ -16,10 +17,10 @@ from __future__ import annotations
 
 import argparse
 import atexit
-import collections
 import logging
 import math
 import os
+import pickle
 import socket
 import subprocess
 import sys
@@ -38,7 +39,7 @@ from drivers.cia402 import STATE_CODE, State
 
 from .config import RigConfig
 from .errors import CsprError
-from .runlog import RunLog
+from .runlog import RunLog, SharedSegment
 
 __all__ = ["Telemetry", "TelemetryError", "add_arguments", "from_args", "view_recording",
            "contour_distance", "bench_publish_cost", "rerun_executable"]
@@ -128,6 +129,8 @@ def from_args(args: argparse.Namespace, *, application_id: str = "cspr_hil", rec
 
     ``max_lag_rows`` defaults to 2 s of cycles for the gateway and to unbounded offline (a
     simulation may run faster than real time; nothing needs protecting there).
+    The log is moved into shared memory (:meth:`RunLog.share`, once, before the run) and a
+    telemetry process is started; this returns once it has opened the sinks.
     Raises TelemetryError for contradictory flags or a server that does not come up.
     """
     if not wants_telemetry(args):
@@ -140,38 +143,14 @@ def from_args(args: argparse.Namespace, *, application_id: str = "cspr_hil", rec
         raise TelemetryError("--viewer and --headless contradict each other; use --save FILE.rrd or --serve "
                              "--headless on a machine without a display")
 
-    rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
-    processes: list[subprocess.Popen] = []
-    try:
-        if args.stdout:
-            rec.stdout()
-        else:
-            sinks: list = []
-            if args.viewer:
-                _ensure_viewer(DEFAULT_GRPC_PORT)
-                sinks.append(rr.GrpcSink(_proxy_url(LOOPBACK, DEFAULT_GRPC_PORT)))
-            if args.connect or args.url:
-                url = args.url or _proxy_url(LOOPBACK, DEFAULT_GRPC_PORT)
-                if not args.viewer or url != _proxy_url(LOOPBACK, DEFAULT_GRPC_PORT):
-                    sinks.append(rr.GrpcSink(url))
-            if args.serve:
-                processes.append(_start_server(args.serve_bind, args.serve_port, args.serve_web_port, not args.headless))
-                host = LOOPBACK if args.serve_bind in ("0.0.0.0", "::", "") else args.serve_bind
-                sinks.append(rr.GrpcSink(_proxy_url(host, args.serve_port)))
-            if args.save:
-                Path(args.save).expanduser().resolve().parent.mkdir(parents=True, exist_ok=True)
-                sinks.append(rr.FileSink(str(Path(args.save).expanduser())))
-            rec.set_sinks(*sinks)
-        rec.send_recording_name(recording_name)
-    except BaseException:
-        for p in processes:
-            _terminate(p)
-        raise
+    sinks = {k: getattr(args, k, None) for k in ("stdout", "viewer", "connect", "url", "serve", "save", "headless",
+                                                 "serve_bind", "serve_port", "serve_web_port")}
     if max_lag_rows is None:
         max_lag_rows = max(64, int(math.ceil(2.0 / period_s))) if gateway else max(1, int(log.capacity))
-    return Telemetry(rec, rig=rig, log=log, reference_path_m=reference_path_m, tension_min_N=tension_min_N,
-                     tension_max_N=tension_max_N, period_s=period_s, gateway=gateway,
-                     contour_error=contour_error, max_lag_rows=max_lag_rows, tick_s=tick_s, processes=processes)
+    return Telemetry(sinks, application_id=application_id, recording_name=recording_name, rig=rig, log=log,
+                     reference_path_m=reference_path_m, tension_min_N=tension_min_N, tension_max_N=tension_max_N,
+                     period_s=period_s, gateway=gateway, contour_error=contour_error, max_lag_rows=max_lag_rows,
+                     tick_s=tick_s)
 
 
 def _check_inputs(reference_path_m, tension_min_N: float, tension_max_N: float, period_s: float) -> np.ndarray:
@@ -245,87 +224,164 @@ def _tension_colors(t_N: np.ndarray, t_min_N: float, t_max_N: float) -> np.ndarr
 
 
 # ---------------------------------------------------------------------------------------------
-# The telemetry object
+# The telemetry object (control process side)
 # ---------------------------------------------------------------------------------------------
-class Telemetry:
-    """Streams a RunLog to rerun from its own thread. Build it with :func:`from_args`.
+_EVENT_TEXT_MAX = 900     # characters: one event is one atomic pipe write (<= PIPE_BUF)
 
-    Life cycle: ``start()`` (static data, blueprint, thread), ``publish(k)`` once per cycle,
-    ``event(...)`` on faults / stop, ``close()`` (drain, flush, finalise the file). Usable as a
-    context manager; close() is also registered with atexit until it has run.
+
+class Telemetry:
+    """Streams a RunLog to rerun from a child process. Build it with :func:`from_args`.
+
+    The child (``python -m cspr_hil.telemetry_worker``) opens the sinks, sends the static data,
+    the blueprint and the rows, reading them from the RunLog in shared memory; this object
+    only stores the published row index and forwards events, so the control process holds no
+    GIL for telemetry. Life cycle: ``start()``, ``publish(k)`` once per cycle, ``event(...)``
+    on faults / stop, ``close()`` (the child sends the rest, finalises the file and exits).
+    Usable as a context manager; close() is registered with atexit until it has run.
     """
 
-    def __init__(self, recording: rr.RecordingStream, *, rig: RigConfig, log: RunLog,
-                 reference_path_m: np.ndarray, tension_min_N: float, tension_max_N: float,
-                 period_s: float, gateway: bool,
-                 contour_error: Callable[[np.ndarray], np.ndarray] | None = None,
+    def __init__(self, sinks: dict, *, application_id: str = "cspr_hil", recording_name: str, rig: RigConfig,
+                 log: RunLog, reference_path_m: np.ndarray, tension_min_N: float, tension_max_N: float,
+                 period_s: float, gateway: bool, contour_error: Callable[[np.ndarray], np.ndarray] | None = None,
                  max_lag_rows: int | None = None, tick_s: float = 0.05, rate_3d_hz: float = 30.0,
-                 processes: list[subprocess.Popen] | tuple = ()):
+                 start_timeout_s: float = 60.0, close_timeout_s: float = 60.0):
+        from . import telemetry_worker as tw  # noqa: PLC0415
+
         path = _check_inputs(reference_path_m, tension_min_N, tension_max_N, period_s)
-        self.rec = recording
-        self.rig = rig
         self.log = log
-        self.reference_path_m = path
-        self.tension_min_N = float(tension_min_N)
-        self.tension_max_N = float(tension_max_N)
-        self.period_s = float(period_s)
-        self.gateway = bool(gateway)
-        self._contour = contour_error if contour_error is not None else PolylineDistance(path)
         self.max_lag_rows = int(max_lag_rows) if max_lag_rows is not None else max(64, int(math.ceil(2.0 / period_s)))
         self.tick_s = float(tick_s)
-        self.dt_3d_s = 1.0 / float(rate_3d_hz)
-        self.max_batch_rows = 4096
-        self._processes = list(processes)
-        self._anchors = rig.anchors.astype(np.float32)
-
-        self._head = -1                 # last row published by the cycle (hot path writes it)
-        self._next = 0                  # first row not yet sent or dropped (worker only)
-        self._last_3d_row = -1
-        self._last_3d_bin: int | None = None
-        self._first_bounds = True
-        self._last_state: list[int | None] = [None, None, None]
-        self._events: collections.deque = collections.deque(maxlen=10_000)
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self.close_timeout_s = float(close_timeout_s)
+        self.server_pids: list[int] = []
+        self.worker_priority = ""
+        self._tw = tw
         self._lock = threading.Lock()
-        self._started = False
-        self._closed = False
-        self.samples_written = 0
-        self.samples_dropped = 0
-        self.events_written = 0
-        self.batches = 0
-        self.send_time_s = 0.0
-        self.error: str | None = None
+        self._started = self._closed = False
+        self._final: dict | None = None
+        self._events_lost = 0
+        self._proc: subprocess.Popen | None = None
+        self._cmd_w = self._res_r = -1
+        contour_blob = None
+        if contour_error is not None:
+            try:
+                contour_blob = pickle.dumps(contour_error, protocol=pickle.HIGHEST_PROTOCOL)
+            except Exception as e:  # noqa: BLE001 - lambdas and closures do not pickle
+                _log.warning("telemetry: contour_error %r cannot be sent to the telemetry process (%s: %s); "
+                             "error/contour is the distance to reference_path_m (pass a module-level function "
+                             "or a functools.partial instead)", contour_error, type(e).__name__, e)
+        log.share()
+        try:
+            self._control_seg = SharedSegment(name=f"cspr-telemetry-{os.getpid()}-{uuid.uuid4().hex[:12]}",
+                                              create=True, size=8 * tw.CONTROL_SLOTS)
+        except BaseException:
+            log.unlink()
+            raise
+        control = np.frombuffer(self._control_seg.buf, dtype=np.int64, count=tw.CONTROL_SLOTS)
+        control[:] = 0
+        control[tw.SLOT_HEAD] = -1
+        self._control = control
+        self._head = memoryview(control).cast("B").cast("q")
+        cfg = {"sys_path": list(sys.path), "log_segment": log.segment_name,
+               "capacity": int(log.capacity), "control_segment": self._control_seg.name, "sinks": sinks,
+               "application_id": application_id, "recording_name": recording_name, "rig": rig,
+               "reference_path_m": path, "tension_min_N": float(tension_min_N), "tension_max_N": float(tension_max_N),
+               "gateway": bool(gateway), "contour": contour_blob, "max_lag_rows": self.max_lag_rows,
+               "tick_s": self.tick_s, "rate_3d_hz": float(rate_3d_hz)}
+        try:
+            self._spawn(cfg, start_timeout_s)
+        except BaseException:
+            self._abort()
+            raise
+        # both processes map the segments now: remove their names, nothing can leak from here on
+        self._control_seg.unlink()
+        log.unlink()
+        atexit.register(self.close)
+
+    def _spawn(self, cfg: dict, timeout_s: float) -> None:
+        tw = self._tw
+        cmd_r, self._cmd_w = os.pipe()
+        self._res_r, res_w = os.pipe()
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+        try:
+            self._proc = subprocess.Popen([sys.executable, "-m", "cspr_hil.telemetry_worker", str(cmd_r), str(res_w)],
+                                          pass_fds=(cmd_r, res_w), stdin=subprocess.DEVNULL, env=env, close_fds=True,
+                                          stdout=None if cfg["sinks"]["stdout"] else subprocess.DEVNULL)
+        except OSError as e:
+            raise TelemetryError(f"cannot start the telemetry process ({e})") from e
+        finally:
+            os.close(cmd_r)
+            os.close(res_w)
+        try:
+            tw.write_all(self._cmd_w, tw.frame(("config", cfg)))
+        except OSError as e:
+            raise TelemetryError(f"the telemetry process (pid {self._proc.pid}) exited at start-up ({e})") from e
+        msg = tw.FrameReader(self._res_r).next(timeout_s)
+        if msg is None:
+            code = self._proc.poll()
+            raise TelemetryError(f"the telemetry process (pid {self._proc.pid}) "
+                                 + (f"exited with code {code}" if code is not None else f"did not start within {timeout_s:.0f} s")
+                                 + " before opening the sinks; see its messages above")
+        if msg[0] == "error":
+            raise TelemetryError(msg[1])
+        info = msg[1]
+        self.server_pids = list(info.get("server_pids", []))
+        self.worker_priority = info.get("priority", "")
+        if info.get("warning"):
+            _log.warning("telemetry: %s", info["warning"])
+        os.set_blocking(self._cmd_w, False)     # event() must never wait for the child
+
+    def _abort(self) -> None:
+        """from_args failed: stop the child, unlink the segments, close the pipes."""
+        if self._cmd_w >= 0:
+            fd, self._cmd_w = self._cmd_w, -1
+            os.close(fd)
+        if self._proc is not None:
+            _stop_process(self._proc, 10.0)
+        if self._res_r >= 0:
+            os.close(self._res_r)
+            self._res_r = -1
+        self._control_seg.unlink()
+        self.log.unlink()
+        self._closed = True
+        self._final = self._live_stats()
 
     # -- life cycle ------------------------------------------------------------------------
     def start(self) -> None:
-        """Send the static data and the blueprint once, then start the sending thread."""
+        """The child sends the static data and the blueprint, then the rows every ``tick_s``."""
         with self._lock:
             if self._started or self._closed:
                 return
             self._started = True
-            try:
-                self._send_static()
-            except Exception as e:  # a broken sink must not stop the run
-                self._fail(e)
-            self._thread = threading.Thread(target=self._run, name="cspr-telemetry", daemon=True)
-            self._thread.start()
-            atexit.register(self.close)
+            self._send(("start",))
 
     def publish(self, k: int) -> None:
-        """Hot path: row ``k`` of the RunLog is final. O(1), no lock, no allocation, never raises."""
-        self._head = k
+        """Hot path: row ``k`` of the RunLog is final. One int64 store in shared memory, never raises."""
+        try:
+            self._head[0] = k
+        except Exception:  # noqa: BLE001
+            pass
 
     def event(self, t_s: float, text: str, level: str = "INFO") -> None:
-        """Queue a text event (fault, stop reason) at run time ``t_s``; sent by the thread. Never raises."""
+        """Forward a text event (fault, stop reason) at run time ``t_s``; never blocks, never raises."""
         try:
             lvl = str(level).upper()
-            self._events.append((float(t_s), str(text), lvl if lvl in _LEVELS else "INFO"))
+            self._send(("event", float(t_s), str(text)[:_EVENT_TEXT_MAX], lvl if lvl in _LEVELS else "INFO"))
         except Exception:  # noqa: BLE001 - an event must never break the caller
             pass
 
+    def _send(self, msg: tuple) -> None:
+        fd = self._cmd_w
+        if self._closed or fd < 0:
+            return
+        try:
+            os.write(fd, self._tw.frame(msg))            # <= PIPE_BUF: all or nothing
+        except OSError:                                  # pipe full (child stalled) or child gone
+            self._events_lost += 1
+
     def close(self) -> dict:
-        """Drain the rows and events still pending, flush and close the sinks; idempotent, never raises.
+        """Tell the child to send everything up to ``count``, finalise and exit; idempotent, never raises.
 
         Returns ``{"samples_written", "samples_dropped", "cycles", "events_written", "batches",
         "send_time_s", "error"}``; samples_written + samples_dropped == cycles.
@@ -338,31 +394,51 @@ class Telemetry:
             atexit.unregister(self.close)
         except Exception:  # noqa: BLE001
             pass
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=60.0)
-            if self._thread.is_alive():
-                self._fail(TimeoutError("telemetry thread did not finish within 60 s"))
-        else:                   # never started: nothing was sent, the rows count as dropped
-            self.samples_dropped += self._available() - self._next
-            self._next = self._available()
+        final = None
         try:
-            self.rec.flush(timeout_sec=30.0)
+            fd, self._cmd_w = self._cmd_w, -1
+            os.close(fd)                        # end of file: the child drains, flushes and exits
+            msg = self._tw.FrameReader(self._res_r).next(self.close_timeout_s)
+            if msg is not None and msg[0] == "stats":
+                final = msg[1]
         except Exception as e:  # noqa: BLE001
-            self._fail(e)
+            _log.warning("telemetry: no statistics from the telemetry process (%s)", e)
         try:
-            self.rec.disconnect()
-        except Exception as e:  # noqa: BLE001
-            self._fail(e)
-        for p in self._processes:
-            _terminate(p)
+            _stop_process(self._proc, 10.0)
+            os.close(self._res_r)
+            self._res_r = -1
+        except Exception:  # noqa: BLE001
+            pass
+        try:
+            self._control_seg.unlink()
+            self.log.unlink()
+        except Exception:  # noqa: BLE001
+            pass
+        if final is None:
+            final = self._live_stats()
+            final["samples_dropped"] = final["cycles"] - final["samples_written"]
+            final["error"] = (f"the telemetry process (pid {self._proc.pid if self._proc else '?'}) did not finish "
+                              f"within {self.close_timeout_s:.0f} s; the recording may be incomplete")
+        if self._events_lost:
+            _log.warning("telemetry: %d events not forwarded (telemetry process not reading)", self._events_lost)
+        self._final = final
         return self.stats()
 
     def stats(self) -> dict:
-        """Counters so far; after close() samples_written + samples_dropped == cycles."""
-        return {"samples_written": self.samples_written, "samples_dropped": self.samples_dropped,
-                "cycles": self._available(), "events_written": self.events_written,
-                "batches": self.batches, "send_time_s": self.send_time_s, "error": self.error}
+        """Counters so far (live from the child); after close() samples_written + samples_dropped == cycles."""
+        return dict(self._final) if self._final is not None else self._live_stats()
+
+    def _live_stats(self) -> dict:
+        c, tw = self._control, self._tw
+        cycles = min(max(int(c[tw.SLOT_HEAD]) + 1, self.log.count), int(self.log.capacity))
+        return {"samples_written": int(c[tw.SLOT_WRITTEN]), "samples_dropped": int(c[tw.SLOT_DROPPED]),
+                "cycles": cycles, "events_written": int(c[tw.SLOT_EVENTS]), "batches": int(c[tw.SLOT_BATCHES]),
+                "send_time_s": int(c[tw.SLOT_SEND_NS]) / 1e9, "error": None}
+
+    @property
+    def pid(self) -> int | None:
+        """Process id of the telemetry process."""
+        return self._proc.pid if self._proc is not None else None
 
     def __enter__(self) -> Telemetry:
         self.start()
@@ -371,248 +447,15 @@ class Telemetry:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    # -- worker ------------------------------------------------------------------------------
-    def _available(self) -> int:
-        n = max(self._head + 1, self.log.count)
-        return min(n, int(self.log.capacity))
 
-    def _run(self) -> None:
-        while not self._stop.wait(self.tick_s):
-            self._drain(final=False)
-        self._drain(final=True)
-
-    def _drain(self, final: bool) -> None:
-        end = self._available()
-        lag = end - self._next
-        if lag > self.max_lag_rows:           # too far behind: skip the oldest rows
-            skip = lag - self.max_lag_rows
-            self.samples_dropped += skip
-            self._next += skip
-        if self.error is not None:            # sink broken: count everything as dropped
-            self.samples_dropped += end - self._next
-            self._next = end
-            return
-        t0 = time.perf_counter()
-        try:
-            while self._next < end:
-                stop = min(end, self._next + self.max_batch_rows)
-                self._send_rows(self._next, stop)
-                self.samples_written += stop - self._next
-                self._next = stop
-                self.batches += 1
-                if not final:
-                    break
-            self._send_events()
-        except Exception as e:  # noqa: BLE001 - reported in close(); the run goes on
-            self._fail(e)
-            self.samples_dropped += end - self._next
-            self._next = end
-        self.send_time_s += time.perf_counter() - t0
-
-    def _fail(self, e: BaseException) -> None:
-        if self.error is None:
-            self.error = f"{type(e).__name__}: {e}"
-            _log.warning("telemetry stopped sending (%s); the run continues, remaining samples are "
-                         "counted as dropped", self.error)
-
-    # -- what is sent ------------------------------------------------------------------------
-    def _send_static(self) -> None:
-        rec = self.rec
-        a = self._anchors
-        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        rec.log("world/anchors", rr.Points3D(a, radii=0.025, colors=(220, 220, 220),
-                                             labels=[f"A{i + 1}" for i in range(3)]), static=True)
-        rec.log("world/reference_path", rr.LineStrips3D([self.reference_path_m.astype(np.float32)], radii=0.002,
-                                                        colors=(150, 150, 150)), static=True)
-        ws = self.rig.workspace
-        lo, hi = np.asarray(ws.min_m), np.asarray(ws.max_m)
-        rec.log("world/workspace", rr.Boxes3D(centers=[(lo + hi) / 2], half_sizes=[(hi - lo) / 2],
-                                              colors=(110, 110, 130, 160), radii=0.0015, fill_mode="MajorWireframe",
-                                              labels=["workspace"], show_labels=False), static=True)
-        rec.log("world/load", rr.Points3D.from_fields(radii=0.035, colors=(255, 170, 40)), static=True)
-        rec.log("world/reference_point", rr.Points3D.from_fields(radii=0.012, colors=(255, 255, 255)), static=True)
-        rec.log("world/trace", rr.LineStrips3D.from_fields(radii=0.003, colors=(255, 170, 40)), static=True)
-        rec.log("world/cables", rr.LineStrips3D.from_fields(radii=0.004), static=True)
-        for i in range(3):
-            c = _AXIS_COLORS[i]
-            rec.log(f"tension/{i + 1}", rr.SeriesLines(names=f"T{i + 1} cmd", colors=c, widths=1.5), static=True)
-            rec.log(f"torque/{i + 1}", rr.SeriesLines(names=f"C{i + 1} cmd", colors=c), static=True)
-        # three series per entity (one instance per cable / axis): fewer sends per batch
-        for path, names, width in (("tension/actual", ["T1 actual", "T2 actual", "T3 actual"], 0.7),
-                                   ("motor/angle_rad", ["theta1", "theta2", "theta3"], 1.0),
-                                   ("motor/speed_rad_s", ["omega1", "omega2", "omega3"], 1.0),
-                                   ("velocity", ["vx", "vy", "vz"], 1.0)):
-            rec.log(path, rr.SeriesLines(names=names, colors=list(_AXIS_COLORS), widths=[width] * 3), static=True)
-        rec.log("tension/bounds", rr.SeriesLines(names=["T_min", "T_max"], colors=[(255, 255, 255), (255, 255, 255)],
-                                                 widths=[1.0, 1.0]), static=True)
-        for i, ax in enumerate("xyz"):
-            c = _AXIS_COLORS[i]
-            rec.log(f"position/{ax}", rr.SeriesLines(names=f"{ax}", colors=c, widths=1.5), static=True)
-            rec.log(f"reference/{ax}", rr.SeriesLines(names=f"{ax} ref", colors=(200, 200, 200), widths=0.8), static=True)
-        rec.log("error/contour", rr.SeriesLines(names="contour", colors=(255, 170, 40)), static=True)
-        rec.log("error/tracking", rr.SeriesLines(names="tracking", colors=(120, 180, 255)), static=True)
-        rec.log("mpc/step_us", rr.SeriesLines(names="MPC step [us]"), static=True)
-        rec.log("mpc/qp_status", rr.SeriesPoints(names="QP status", marker_sizes=1.0), static=True)
-        if self.gateway:
-            for name in ("lateness_us", "compute_us", "slack_us", "missed_deadlines", "feedback_timeouts"):
-                rec.log(f"timing/{name}", rr.SeriesLines(names=name), static=True)
-            cfg = rr.StateConfiguration(values=[s.value for s in _STATES], labels=[s.value for s in _STATES],
-                                        colors=[_STATE_COLORS[s] for s in _STATES])
-            for i in range(3):
-                rec.log(f"drives/{i + 1}/state", cfg, static=True)
-        rec.send_blueprint(self.blueprint(), make_active=True, make_default=True)
-
-    def blueprint(self) -> rrb.Blueprint:
-        """Viewer layout: 3D scene | tensions, errors, timing (gateway) or torques."""
-        a = self.rig.anchors
-        home = np.asarray(self.rig.geometry.home_m, dtype=float)
-        span = float(np.max(np.linalg.norm(a - a.mean(axis=0), axis=1)))
-        target = (a.mean(axis=0) + home) / 2.0
-        target[2] = home[2] * 0.65
-        eye_dir = np.array([0.55, -1.0, 0.55])
-        eye = target + eye_dir / np.linalg.norm(eye_dir) * 3.3 * max(span, 0.1)
-        trace_ranges = [rrb.VisibleTimeRange(tl, start=rrb.TimeRangeBoundary.infinite(),
-                                             end=rrb.TimeRangeBoundary.cursor_relative())
-                        for tl in ("time", "cycle")]
-        scene = rrb.Spatial3DView(
-            origin="world", name="rig (world, z up)",
-            eye_controls=rrb.EyeControls3D(position=eye, look_target=target, eye_up=(0.0, 0.0, 1.0)),
-            overrides={"/world/trace": [rrb.VisibleTimeRanges(trace_ranges)]},
-        )
-        tensions = rrb.TimeSeriesView(contents=["tension/1", "tension/2", "tension/3", "tension/bounds"],
-                                      name="cable tensions (commanded) [N]", plot_legend=rrb.PlotLegend("LeftTop"))
-        actual = rrb.TimeSeriesView(contents=["tension/actual", "tension/bounds"], name="tensions actual [N]")
-        motors = rrb.TimeSeriesView(contents=["motor/**"], name="motor angle [rad] / speed [rad/s]")
-        errors = rrb.TimeSeriesView(origin="error", name="contour / tracking error [m]")
-        torques = rrb.TimeSeriesView(origin="torque", name="torque commands [N m]")
-        position = rrb.TimeSeriesView(contents=["position/**", "reference/**"], name="position / reference [m]")
-        mpc = rrb.TimeSeriesView(origin="mpc", name="MPC")
-        events = rrb.TextLogView(origin="events", name="events")
-        if self.gateway:
-            lower = rrb.Tabs(
-                rrb.TimeSeriesView(contents=["timing/lateness_us", "timing/compute_us", "timing/slack_us"],
-                                   name="cycle timing [us]"),
-                rrb.StateTimelineView(origin="drives", name="drive states"),
-                rrb.TimeSeriesView(contents=["timing/missed_deadlines", "timing/feedback_timeouts"],
-                                   name="missed deadlines / feedback timeouts"),
-                torques, actual, position, motors, mpc, events,
-            )
-        else:
-            lower = rrb.Tabs(torques, actual, position, motors, mpc, events)
-        return rrb.Blueprint(
-            rrb.Horizontal(scene, rrb.Vertical(tensions, errors, lower, row_shares=[1.3, 1.0, 1.2]),
-                           column_shares=[1.15, 1.0]),
-            rrb.TimePanel(state="collapsed", timeline="time", play_state="following"),
-            collapse_panels=True,
-        )
-
-    def _send_rows(self, s: int, e: int) -> None:
-        """Send rows [s, e) of the RunLog (called on the worker thread only)."""
-        log, rec = self.log, self.rec
-        t = log.t_s[s:e]
-        idx = [rr.TimeColumn("time", duration=t), rr.TimeColumn("cycle", sequence=np.arange(s, e))]
-
-        def scalars(path: str, values: np.ndarray) -> None:
-            # = rr.Scalars.columns(scalars=values), built directly (about 40 % cheaper per send)
-            v = np.ascontiguousarray(values, dtype=np.float64)
-            k = 1 if v.ndim == 1 else v.shape[1]
-            col = rr.ComponentColumn(_SCALARS, _ArrowBatch(pa.array(v.reshape(-1))),
-                                     offsets=np.arange(0, v.size + 1, k, dtype=np.int32))
-            rec.send_columns(path, indexes=idx, columns=[col], strict=True)
-
-        pos = log.position_m[s:e]
-        ref = log.reference_m[s:e]
-        for i in range(3):
-            scalars(f"tension/{i + 1}", log.tension_cmd_N[s:e, i])
-            scalars(f"torque/{i + 1}", log.torque_cmd_Nm[s:e, i])
-        for i, ax in enumerate("xyz"):
-            scalars(f"position/{ax}", pos[:, i])
-            scalars(f"reference/{ax}", ref[:, i])
-        scalars("tension/actual", log.tension_actual_N[s:e])
-        scalars("motor/angle_rad", log.motor_angle_rad[s:e])
-        scalars("motor/speed_rad_s", log.motor_speed_rad_s[s:e])
-        scalars("velocity", log.velocity_m_s[s:e])
-        scalars("error/contour", np.asarray(self._contour(pos), dtype=float).reshape(-1))
-        scalars("error/tracking", np.linalg.norm(pos - ref, axis=1))
-        scalars("mpc/step_us", log.mpc_step_us[s:e])
-        scalars("mpc/qp_status", log.qp_status[s:e].astype(np.float64))
-        # bounds: rerun 0.41 draws no static scalars in a time series view, so one row per batch
-        # (and one at the first row ever, so the lines start with the run)
-        rows = [s, e - 1] if self._first_bounds else [e - 1]
-        self._first_bounds = False
-        rec.send_columns("tension/bounds",
-                         indexes=[rr.TimeColumn("time", duration=log.t_s[rows]), rr.TimeColumn("cycle", sequence=rows)],
-                         columns=rr.Scalars.columns(scalars=[[self.tension_min_N, self.tension_max_N]] * len(rows)),
-                         strict=True)
-        if self.gateway:
-            scalars("timing/lateness_us", log.lateness_us[s:e])
-            scalars("timing/compute_us", log.compute_us[s:e])
-            scalars("timing/slack_us", log.slack_us[s:e])
-            scalars("timing/missed_deadlines", log.missed_deadlines[s:e].astype(np.float64))
-            scalars("timing/feedback_timeouts", log.feedback_timeouts[s:e].astype(np.float64))
-            self._send_states(s, e)
-        self._send_3d(s, e)
-
-    def _send_states(self, s: int, e: int) -> None:
-        codes = self.log.drive_state[s:e]
-        for i in range(3):
-            c = codes[:, i].astype(np.int64)
-            prev = self._last_state[i]
-            change = np.flatnonzero(np.r_[c[0] != prev if prev is not None else True, c[1:] != c[:-1]])
-            if change.size == 0:
-                continue
-            rows = s + change
-            names = [_STATES[v].value if 0 <= v < len(_STATES) else State.UNKNOWN.value for v in c[change]]
-            self.rec.send_columns(f"drives/{i + 1}/state",
-                                  indexes=[rr.TimeColumn("time", duration=self.log.t_s[rows]),
-                                           rr.TimeColumn("cycle", sequence=rows)],
-                                  columns=rr.StateChange.columns(state=names), strict=True)
-            self._last_state[i] = int(c[-1])
-
-    def _send_3d(self, s: int, e: int) -> None:
-        log = self.log
-        bins = np.floor(log.t_s[s:e] / self.dt_3d_s).astype(np.int64)
-        prev = np.r_[bins[0] - 1 if self._last_3d_bin is None else self._last_3d_bin, bins[:-1]]
-        rows = s + np.flatnonzero(bins != prev)
-        if rows.size == 0:
-            return
-        self._last_3d_bin = int(bins[-1])
-        n = rows.size
-        p = log.position_m[rows].astype(np.float32)
-        idx = [rr.TimeColumn("time", duration=log.t_s[rows]), rr.TimeColumn("cycle", sequence=rows)]
-        strips = np.empty((n, 3, 2, 3), dtype=np.float32)
-        strips[:, :, 0, :] = self._anchors[None]
-        strips[:, :, 1, :] = p[:, None, :]
-        colors = _tension_colors(log.tension_actual_N[rows], self.tension_min_N, self.tension_max_N)
-        self.rec.send_columns("world/cables", indexes=idx,
-                              columns=rr.LineStrips3D.columns(strips=strips.reshape(n * 3, 2, 3),
-                                                              colors=colors).partition([3] * n), strict=True)
-        self.rec.send_columns("world/load", indexes=idx, columns=rr.Points3D.columns(positions=p), strict=True)
-        self.rec.send_columns("world/reference_point", indexes=idx,
-                              columns=rr.Points3D.columns(positions=log.reference_m[rows].astype(np.float32)), strict=True)
-        # trace: one strip per 3D sample covering every cycle since the previous one
-        first = self._last_3d_row if self._last_3d_row >= 0 else rows[0]
-        bounds = np.r_[first, rows]
-        segs = [log.position_m[bounds[j]:bounds[j + 1] + 1].astype(np.float32) for j in range(n)]
-        segs = [sg if sg.shape[0] >= 2 else np.repeat(sg, 2, axis=0) for sg in segs]
-        self.rec.send_columns("world/trace", indexes=idx, columns=rr.LineStrips3D.columns(strips=segs), strict=True)
-        self._last_3d_row = int(rows[-1])
-
-    def _send_events(self) -> None:
-        if not self._events:
-            return
-        items = []
-        while self._events:
-            items.append(self._events.popleft())
-        n = self._available()
-        t_log = self.log.t_s[:n]
-        times = np.array([it[0] for it in items])
-        cycles = np.clip(np.searchsorted(t_log, times, side="right") - 1, 0, None) if n else np.zeros(len(items), int)
-        self.rec.send_columns("events", indexes=[rr.TimeColumn("time", duration=times),
-                                                 rr.TimeColumn("cycle", sequence=cycles)],
-                              columns=rr.TextLog.columns(text=[it[1] for it in items], level=[it[2] for it in items]),
-                              strict=True)
-        self.events_written += len(items)
+def _stop_process(proc: subprocess.Popen, timeout_s: float) -> None:
+    """Wait for ``proc``; after ``timeout_s`` terminate it, then kill it. Never raises."""
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        _terminate(proc)
+    except Exception:  # noqa: BLE001
+        pass
 
 
 # ---------------------------------------------------------------------------------------------
@@ -722,10 +565,10 @@ def _terminate(proc: subprocess.Popen) -> None:
 # Benchmark (not a test)
 # ---------------------------------------------------------------------------------------------
 def bench_publish_cost(n: int = 3000, period_s: float = 0.001, paced: bool = True) -> dict:
-    """Cost of publish() in us (median, p99, max) with the thread sending to a temporary .rrd.
+    """Cost of ``log.count = k + 1; publish(k)`` in us (median, p99, max) with the telemetry process sending to a temporary .rrd.
 
     The producer writes rows of a synthetic circle run and, if ``paced``, keeps the real cycle
-    period, so the thread competes with it as in a run.
+    period, so the telemetry process competes with it for the CPU as in a run.
     """
     import tempfile  # noqa: PLC0415
 
@@ -751,9 +594,9 @@ def bench_publish_cost(n: int = 3000, period_s: float = 0.001, paced: bool = Tru
                 for name in RunLog.ARRAYS:
                     getattr(log, name)[k] = getattr(src, name)[k]
                 t0 = clock()
+                log.count = k + 1          # the cycle's whole hand-off: count slot, then publish
                 tel.publish(k)
                 cost_ns[k] = clock() - t0
-                log.count = k + 1
                 if paced:
                     next_t += period_s
                     dt = next_t - time.perf_counter()

@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 import tracemalloc
 from pathlib import Path
@@ -40,6 +40,7 @@ def parse(*flags: str) -> argparse.Namespace:
 def make(cfg, path: Path, *, gateway=True, n_s=3.0, period_s=0.002, **kw):
     """(telemetry, empty RunLog to fill, full synthetic source log, reference polyline)."""
     src, ref = synthetic_circle_log(cfg.rig, period_s=period_s, duration_s=n_s, gateway=gateway)
+    ref = kw.pop("reference_path_m", ref)
     log = RunLog(capacity=src.count)
     tel = tm.from_args(parse("--save", str(path)), recording_name="test", rig=cfg.rig, log=log,
                        reference_path_m=ref, tension_min_N=cfg.rig.cables.tension_min_N,
@@ -190,21 +191,18 @@ def test_paced_run_to_file_drops_nothing(cfg, tmp_path):
 def test_publish_does_not_block_on_a_stalled_consumer_and_drops_are_counted(cfg, tmp_path):
     path = tmp_path / "stalled.rrd"
     tel, log, src, _ = make(cfg, path, gateway=True, n_s=10.0, max_lag_rows=500)
-    inside, release = threading.Event(), threading.Event()
-    real_send = tel._send_rows
-
-    def slow_sink(s, e):  # a viewer or disk that stops accepting data
-        inside.set()
-        release.wait(30.0)
-        real_send(s, e)
-
-    tel._send_rows = slow_sink
     tel.start()
-    produce(tel, log, src, rows=50)
-    assert inside.wait(10.0)
-    produce(tel, log, src)               # all 5000 cycles while the consumer is stuck
-    assert not release.is_set() and tel._thread.is_alive() and inside.is_set()
-    release.set()
+    produce(tel, log, src, rows=50, period_s=0.002)
+    wait_for(lambda: tel.stats()["samples_written"] > 0)
+    os.kill(tel.pid, signal.SIGSTOP)     # a telemetry process that stops consuming (viewer, disk)
+    try:
+        t0 = time.perf_counter()
+        produce(tel, log, src)           # all 5000 cycles while the consumer is stopped
+        tel.event(1.0, "while stopped")
+        produced_s = time.perf_counter() - t0
+        assert tel.stats()["samples_written"] < 50 and produced_s < 30
+    finally:
+        os.kill(tel.pid, signal.SIGCONT)
     stats = tel.close()
     assert stats["samples_dropped"] > 0
     assert stats["samples_written"] + stats["samples_dropped"] == stats["cycles"] == src.count
@@ -212,6 +210,13 @@ def test_publish_does_not_block_on_a_stalled_consumer_and_drops_are_counted(cfg,
     assert len(cyc) == stats["samples_written"]
     assert cyc[-1] == src.count - 1      # the newest rows are kept, the oldest skipped
     assert len(np.unique(cyc)) == len(cyc)
+
+
+def wait_for(cond, timeout_s=20.0):
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, "condition not reached"
+        time.sleep(0.02)
 
 
 def test_close_idempotent_and_file_complete_after_producer_exception(cfg, tmp_path):
@@ -251,9 +256,8 @@ def test_rows_below_count_are_sent_without_publish(cfg, tmp_path):
     assert tel.close()["samples_written"] == src.count
 
 
-def test_publish_allocates_nothing():
-    tel = tm.Telemetry.__new__(tm.Telemetry)
-    tel._head = -1
+def test_publish_allocates_nothing(cfg, tmp_path):
+    tel, log, src, _ = make(cfg, tmp_path / "alloc.rrd", gateway=False, n_s=0.1)
     ks = list(range(1000, 21000))
     pub = tel.publish
 
@@ -271,35 +275,40 @@ def test_publish_allocates_nothing():
     def calls(xs):
         for k in xs:
             pub(k)
+            log.count = k
+
+    holder = []
 
     def allocating(xs):  # control: the measurement sees a per-call allocation
         for k in xs:
-            tel._head = [k]
+            holder.append([k])
 
     def empty(xs):  # baseline: the loop's own iterator
         for k in xs:
             pass
 
-    baseline = peak_growth(empty)
-    assert peak_growth(allocating) > baseline
-    assert peak_growth(calls) <= baseline
-    assert tel._head == ks[-1] or tel._head == [ks[-1]]
+    try:
+        baseline = peak_growth(empty)
+        assert peak_growth(allocating) > baseline
+        assert peak_growth(calls) <= baseline
+        assert log.count == ks[-1] and tel._head[0] == ks[-1]
+    finally:
+        log.count = 0
+        tel.close()
 
 
 def test_sink_failure_does_not_stop_the_run(cfg, tmp_path):
-    tel, log, src, _ = make(cfg, tmp_path / "fail.rrd", gateway=False, n_s=0.5)
-    calls = []
-
-    def broken(s, e):
-        calls.append((s, e))
-        raise OSError("disk full")
-
-    tel._send_rows = broken
+    """An exception while sending (here: in the contour error, inside the telemetry process)."""
+    tel, log, src, _ = make(cfg, tmp_path / "fail.rrd", gateway=False, n_s=0.5, contour_error=broken_contour)
     tel.start()
     produce(tel, log, src, period_s=0.0005)
     stats = tel.close()
-    assert calls and "disk full" in stats["error"]
+    assert "disk full" in stats["error"]
     assert stats["samples_written"] == 0 and stats["samples_dropped"] == src.count
+
+
+def broken_contour(points_m):
+    raise OSError("disk full")
 
 
 def test_close_without_start(cfg, tmp_path):
@@ -311,14 +320,51 @@ def test_close_without_start(cfg, tmp_path):
                                                         if ch.entity_path == "/tension/1"]
 
 
-def test_event_never_raises():
-    tel = tm.Telemetry.__new__(tm.Telemetry)
-    import collections
-
-    tel._events = collections.deque(maxlen=4)
+def test_event_never_raises(cfg, tmp_path):
+    path = tmp_path / "events.rrd"
+    tel, log, src, _ = make(cfg, path, gateway=False, n_s=0.1)
+    tel.start()
+    produce(tel, log, src)
     tel.event("not a time", "x")          # dropped silently
     tel.event(1.0, "y", level="nonsense")
-    assert list(tel._events) == [(1.0, "y", "INFO")]
+    tel.event(2.0, "z" * 100_000)         # cut to one atomic pipe write
+    stats = tel.close()
+    tel.event(3.0, "after close")
+    assert stats["events_written"] == 2
+    rec = read(path)
+    assert [v[0] for v in column(rec["events"]["rows"], "TextLog:level")] == ["INFO", "INFO"]
+    texts = [t[0] for t in column(rec["events"]["rows"], "TextLog:text")]
+    assert texts[0] == "y" and set(texts[1]) == {"z"} and 0 < len(texts[1]) < 4096
+
+
+def test_no_process_or_shared_memory_left(cfg, tmp_path):
+    before = shm_names()
+    tel, log, src, _ = make(cfg, tmp_path / "clean.rrd", gateway=True, n_s=0.2)
+    assert log.shared and tel.pid is not None
+    assert not (shm_names() - before), "segment names must be removed once the child has attached"
+    tel.start()
+    produce(tel, log, src)
+    pid = tel.pid
+    stats = tel.close()
+    assert stats["samples_written"] == src.count
+    assert not process_alive(pid)
+    assert not (shm_names() - before)
+    assert np.array_equal(log.view("position_m"), src.position_m)   # the parent's arrays stay valid
+    with pytest.raises(tm.TelemetryError):        # refused before any process or segment
+        make(cfg, tmp_path / "x.rrd", reference_path_m=np.zeros((3, 2)))
+    assert not (shm_names() - before)
+
+
+def shm_names() -> set:
+    return {n for n in os.listdir("/dev/shm") if n.startswith("cspr-")} if os.path.isdir("/dev/shm") else set()
+
+
+def process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return Path(f"/proc/{pid}").exists() and "zombie" not in Path(f"/proc/{pid}/status").read_text().lower()
 
 
 def test_bad_inputs_refused(cfg, tmp_path):

@@ -58,7 +58,7 @@ def test_serve_binds_loopback_streams_and_stops(cfg, tmp_path):
     try:
         assert listening(grpc) == {"127.0.0.1"}
         assert listening(web) == {"127.0.0.1"}
-        server = tel._processes[0]
+        (server_pid,) = tel.server_pids      # started by the telemetry process
         # a second rerun process saves what the server forwards (its own server on loopback too)
         out = tmp_path / "received.rrd"
         env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
@@ -81,11 +81,12 @@ def test_serve_binds_loopback_streams_and_stops(cfg, tmp_path):
             client.terminate()
             client.wait(timeout=10)
     assert stats["samples_written"] == src.count and stats["error"] is None
-    assert server.poll() is not None, "close() left the rerun server running"
+    assert not Path(f"/proc/{server_pid}").exists(), "close() left the rerun server running"
+    assert not Path(f"/proc/{tel.pid}").exists(), "close() left the telemetry process running"
     assert not listening(grpc)
 
 
-def test_serve_on_all_interfaces_warns(cfg, capsys):
+def test_serve_on_all_interfaces_warns(cfg, capfd):
     grpc, web = free_port(), free_port()
     p = argparse.ArgumentParser()
     tm.add_arguments(p)
@@ -95,7 +96,7 @@ def test_serve_on_all_interfaces_warns(cfg, capsys):
                        reference_path_m=np.zeros((2, 3)), tension_min_N=5.0, tension_max_N=100.0, period_s=0.002,
                        gateway=True)
     try:
-        assert "ALL interfaces" in capsys.readouterr().err
+        assert "ALL interfaces" in capfd.readouterr().err   # printed by the telemetry process
         assert listening(grpc) == {"0.0.0.0"}
     finally:
         tel.close()
