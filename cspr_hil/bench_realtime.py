@@ -8,6 +8,7 @@ websocket bridge (server bound to 127.0.0.1).
 from __future__ import annotations
 
 import argparse
+import functools
 import contextlib
 import os
 import shutil
@@ -98,7 +99,7 @@ def _telemetry_factory(path: Path | None):
     def factory(gw):
         return tel.from_args(args, recording_name="bench", rig=gw.cfg.rig, log=gw.log, reference_path_m=gw.ref.path.polyline(512),
                              tension_min_N=gw.rig.cables.tension_min_N, tension_max_N=gw.rig.cables.tension_max_N,
-                             period_s=gw.Ts, gateway=True, contour_error=lambda pts: contour_errors(gw.ref.path, pts))
+                             period_s=gw.Ts, gateway=True, contour_error=functools.partial(contour_errors, gw.ref.path))
     return factory
 
 

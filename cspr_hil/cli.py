@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
 from pathlib import Path
@@ -85,7 +86,7 @@ def cmd_sim(args) -> int:
 
     def factory(log, ref):
         return _telemetry(args, cfg, log, ref.path.polyline(1024), cc.period_s, f"sim-{name}", False,
-                          lambda pts: _ce(ref.path, pts))
+                          functools.partial(_ce, ref.path))
 
     progress = _progress(sys.stderr.isatty() and not args.json, f"sim {name}")
     res = run_offline(cfg, sc, cc, actuation_delay=args.delay, progress=progress, telemetry_factory=factory)
@@ -186,7 +187,7 @@ def cmd_run(args) -> int:
 
     def factory(gw):
         return _telemetry(args, cfg, gw.log, gw.ref.path.polyline(1024), cc.period_s, f"run-{name}", True,
-                          lambda pts: contour_errors(gw.ref.path, pts))
+                          functools.partial(contour_errors, gw.ref.path))
 
     def on_event(t, level, text):
         if not args.json and level != "INFO":
