@@ -47,13 +47,18 @@ def _progress(enabled: bool, total_label: str):
     return cb
 
 
-def _print_table(title: str, m: dict) -> None:
-    print(title)
+def _print_table(title: str, m: dict, file=None) -> None:
+    print(title, file=file)
     width = max(len(k) for k in m)
     for k, v in m.items():
         if isinstance(v, float):
             v = f"{v:.6g}"
-        print(f"  {k:<{width}}  {v}")
+        print(f"  {k:<{width}}  {v}", file=file)
+
+
+def _report_stream(args):
+    """With rerun's --stdout the recording owns stdout: results go to stderr."""
+    return sys.stderr if getattr(args, "stdout", False) else sys.stdout
 
 
 def _load(args):
@@ -103,10 +108,11 @@ def cmd_sim(args) -> int:
         summary["telemetry"] = res.info["telemetry"]
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(summary), file=_report_stream(args))
     else:
-        _print_table(f"cspr-hil sim: {name} with {args.controller} ({cc.solver}), {m['steps']} steps", {k: v for k, v in summary.items() if not isinstance(v, (dict, list))})
-        print(f"  figures: {', '.join(str(f) for f in figs)}")
+        _print_table(f"cspr-hil sim: {name} with {args.controller} ({cc.solver}), {m['steps']} steps",
+                     {k: v for k, v in summary.items() if not isinstance(v, (dict, list))}, _report_stream(args))
+        print(f"  figures: {', '.join(str(f) for f in figs)}", file=_report_stream(args))
     return 0
 
 
@@ -206,9 +212,10 @@ def cmd_run(args) -> int:
     if args.can_log:
         summary["can_log"] = str(args.can_log)
     if args.json:
-        print(json.dumps(summary, default=str))
+        print(json.dumps(summary, default=str), file=_report_stream(args))
     else:
-        _print_table(f"cspr-hil run: {name}", {k: v for k, v in summary.items() if not isinstance(v, (dict, list))})
+        _print_table(f"cspr-hil run: {name}", {k: v for k, v in summary.items() if not isinstance(v, (dict, list))},
+                     _report_stream(args))
     return 0 if m["stop_reason"] == "scenario completed" else 3
 
 
