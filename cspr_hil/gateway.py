@@ -31,7 +31,7 @@ from drivers.base import DriveNetwork
 from drivers.cia402 import STATE_CODE, State
 
 from .config import Config, ControllerConfig, ScenarioConfig
-from .errors import CsprError, KinematicsError, TrajectoryError
+from .errors import CsprError, TrajectoryError
 from .kinematics import CableKinematics, static_tensions, unit_vectors
 from .metrics import summarize
 from .motor_torque import MotorTorque
@@ -373,8 +373,8 @@ class Gateway:
                 reason = f"internal error: {type(e).__name__}: {e}"
                 if not self._stopped:
                     self._safe_stop(reason, level="ERROR")
-                if not isinstance(e, (CsprError, KinematicsError, Exception)):
-                    raise
+                if not isinstance(e, Exception):
+                    raise                 # KeyboardInterrupt / SystemExit: after the stop
             finally:
                 if not self._stopped:
                     self._safe_stop("interrupted", level="ERROR")
