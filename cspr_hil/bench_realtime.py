@@ -11,6 +11,7 @@ import argparse
 import functools
 import contextlib
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -74,10 +75,14 @@ def emulator_process(cfg_dir: Path, rate_hz: float):
                     p.kill()
 
 
-def _config_variant(base: Config, tmp: Path, *, wire_time: bool, position_difference: bool) -> Config:
-    d = tmp / f"cfg-{int(wire_time)}-{int(position_difference)}"
+def _config_variant(base: Config, tmp: Path, *, wire_time: bool, position_difference: bool,
+                    max_missed_feedback: int | None = None) -> Config:
+    d = tmp / f"cfg-{int(wire_time)}-{int(position_difference)}-{max_missed_feedback}"
     if not d.exists():
         shutil.copytree(base.directory, d)
+        if max_missed_feedback is not None:
+            p = d / "drives.toml"
+            p.write_text(re.sub(r"max_missed_feedback = \d+", f"max_missed_feedback = {max_missed_feedback}", p.read_text()))
         e = d / "emulator.toml"
         e.write_text(e.read_text().replace("wire_time = false", f"wire_time = {'true' if wire_time else 'false'}"))
         if position_difference:
@@ -105,10 +110,11 @@ def _telemetry_factory(path: Path | None):
 
 def realtime_run(cfg: Config, rate_hz: float, seconds: float, *, mode: str = "in-process", wire_time: bool = False,
                  telemetry_file: Path | None = None, scenario: str = "circle", rss_every_s: float = 0.0,
-                 tmp: Path | None = None, position_difference: bool | None = None) -> dict:
+                 tmp: Path | None = None, position_difference: bool | None = None,
+                 max_missed_feedback: int | None = None) -> dict:
     tmp = tmp or Path(tempfile.mkdtemp(prefix="cspr-bench-"))
     pd = rate_hz > 500 if position_difference is None else position_difference
-    c2 = _config_variant(cfg, tmp, wire_time=wire_time, position_difference=pd)
+    c2 = _config_variant(cfg, tmp, wire_time=wire_time, position_difference=pd, max_missed_feedback=max_missed_feedback)
     cc = c2.controller("mpc-ei").with_period(1.0 / rate_hz)
     rss = []
     stop = threading.Event()
@@ -140,6 +146,7 @@ def realtime_run(cfg: Config, rate_hz: float, seconds: float, *, mode: str = "in
     res = {
         "mode": mode, "rate_hz": rate_hz, "seconds": seconds, "wire_time": wire_time,
         "velocity_source": c2.drives.velocity_source, "telemetry": telemetry_file is not None,
+        "max_missed_feedback": c2.drives.max_missed_feedback,
         "stop_reason": m["stop_reason"], "cycles": n, "missed_deadlines": m["missed_deadlines"],
         "lateness_median_us": m["lateness_median_us"], "lateness_p99_us": m["lateness_p99_us"], "lateness_max_us": m["lateness_max_us"],
         "compute_median_us": m["compute_median_us"], "compute_p99_us": m["compute_p99_us"],

@@ -127,7 +127,8 @@ def cmd_bench(args) -> int:
             import tempfile  # noqa: PLC0415
 
             with tempfile.TemporaryDirectory() as d:
-                rows = [realtime_run(cfg, 500.0, args.soak, telemetry_file=Path(d) / "soak.rrd", rss_every_s=10.0)]
+                rows = [realtime_run(cfg, 500.0, args.soak, telemetry_file=Path(d) / "soak.rrd", rss_every_s=10.0,
+                                     max_missed_feedback=args.max_missed_feedback)]
         else:
             rows = realtime_matrix(cfg, args.seconds)
         if args.json:
@@ -303,6 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true", help="gateway in real time: 500 Hz / 1 kHz, emulator in-process and as its own process, telemetry on/off")
     p.add_argument("--seconds", type=float, default=60.0, help="length of each --realtime run")
     p.add_argument("--soak", type=float, default=0.0, metavar="S", help="one 500 Hz real-time run of S seconds recording telemetry, RSS sampled")
+    p.add_argument("--max-missed-feedback", type=int, default=None, help="--soak: override drives.toml's burst limit (a soak measures timing and memory, not fault tolerance)")
     _common(p)
     p.set_defaults(fn=cmd_bench)
     p = sub.add_parser("run", help="the gateway over CAN (default: built-in emulator on a virtual bus, real time)")
