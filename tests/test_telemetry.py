@@ -428,7 +428,9 @@ def test_tension_colormap_ends():
 
 
 SIGINT_SCRIPT = r'''
-import argparse, sys, time
+import argparse, signal, sys, time
+# a process started from a background job inherits SIGINT ignored: restore Python's handler
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from cspr_hil import telemetry as tm
 from cspr_hil.config import load_config
 from cspr_hil.runlog import RunLog
