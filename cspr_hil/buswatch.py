@@ -53,17 +53,6 @@ class BusRecorder:
         with self.counter._lock:
             return self.counter.bits, time.monotonic()
 
-    def load_percent(self, since: tuple[int, float] | None = None) -> float:
-        c = self.counter
-        with c._lock:
-            if since is not None:
-                bits0, t0 = since
-                dt = time.monotonic() - t0
-                return 100.0 * (c.bits - bits0) / dt / self.bitrate if dt > 0 else 0.0
-            if c.first_s is None or c.last_s == c.first_s:
-                return 0.0
-            return 100.0 * c.bits / (c.last_s - c.first_s) / self.bitrate
-
     def stop(self) -> None:
         """Idempotent, never raises: flush and close the log, shut the listener's bus."""
         if self._stopped:

@@ -28,11 +28,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.base import DriveNetwork
-from drivers.cia402 import STATE_CODE, State
+from drivers.cia402 import STATE_CODE
 
 from .config import Config, ControllerConfig, ScenarioConfig
 from .errors import CsprError, TrajectoryError
-from .kinematics import CableKinematics, static_tensions, unit_vectors
+from .kinematics import CableKinematics, unit_vectors
 from .metrics import summarize
 from .motor_torque import MotorTorque
 from .mpc import make_controller
@@ -244,6 +244,8 @@ class Gateway:
         self._sched = None
         self._k_stop = None
         self._feedback_us = 0.0
+        self._zero3 = np.zeros(3)
+        self._r = np.asarray(rig.motors.drum_radius_m, float)
 
     # ----- events --------------------------------------------------------------------------
     def _event(self, text: str, level: str = "INFO") -> None:
@@ -280,11 +282,6 @@ class Gateway:
         p = self.kin.position_from_angles(self._theta)
         v = self.kin.velocity_from_speeds(p, self._omega)
         return p, v
-
-    def _static_tension(self, p: np.ndarray) -> np.ndarray:
-        _, V = unit_vectors(self.rig.anchors, p)
-        T = static_tensions(V, self.rig.load.mass_kg, self.rig.gravity)
-        return np.clip(T, self.rig.cables.tension_min_N, self.rig.cables.tension_max_N)
 
     def _hold_tensions(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Static tensions for the measured pose plus viscous damping of the motion."""
@@ -390,7 +387,6 @@ class Gateway:
         hold_cycles = 0
         brake_release_at = None
         traj = self.traj
-        j = 0
         alpha = np.zeros(3)
         while True:
             if sig.name:
@@ -415,9 +411,8 @@ class Gateway:
                 return
 
             if self.phase is Phase.ENABLE:
-                tension = self._static_tension(p)
-                torque = self.rig.motors.drum_radius_m * tension
-                torque = np.asarray(torque, float)
+                tension = self._hold_tensions(p, self._zero3)    # static equilibrium preload
+                torque = self._r * tension
                 enabled = net.step_enable()
                 net.write_torques(torque)
                 self._torque[:] = torque
@@ -448,7 +443,7 @@ class Gateway:
             # APPROACH / SCENARIO: MPC-EI + Eq. 22
             j = k - self._k_first
             if j >= traj.n:
-                self._end_cycle_hold(k, p, v, lateness, tc0)
+                self._record_hold(k, p, v, lateness, tc0)
                 self._safe_stop("scenario completed", level="INFO", k=k + 1)
                 return
             if self.phase is Phase.APPROACH and j >= traj.k0:
@@ -490,9 +485,6 @@ class Gateway:
         except Exception:  # noqa: BLE001
             pass
         self._end_cycle(k, p, v, T, torque, 0.0, 0, lateness, tc0)
-
-    def _end_cycle_hold(self, k, p, v, lateness, tc0):
-        self._record_hold(k, p, v, lateness, tc0)
 
     # ----- the stop sequence ------------------------------------------------------------------
     def _safe_stop(self, reason: str, level: str = "INFO", k: int | None = None) -> None:

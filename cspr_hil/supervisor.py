@@ -90,9 +90,11 @@ class Supervisor:
         return None
 
     def check_slack(self, tension_est_N: np.ndarray) -> str | None:
-        low = tension_est_N < self.lim.slack_tension_N
-        self._slack = np.where(low, self._slack + 1, 0)
-        if np.any(self._slack >= self.lim.slack_cycles):
+        # consecutive low cycles per cable, counted in place (this runs every cycle)
+        n = self._slack
+        for i in range(3):
+            n[i] = n[i] + 1 if tension_est_N[i] < self.lim.slack_tension_N else 0
+        if max(n[0], n[1], n[2]) >= self.lim.slack_cycles:
             i = int(np.argmax(self._slack))
             return (f"cable {i + 1} slack: tension estimated from torque actual {tension_est_N[i]:.2f} N < "
                     f"{self.lim.slack_tension_N} N for {self._slack[i]} cycles")

@@ -31,9 +31,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import rerun as rr
-import rerun.blueprint as rrb
 
 from drivers.cia402 import STATE_CODE, State
 

@@ -239,7 +239,7 @@ class Plant:
 
     def _accel_eq4(self, x, torque, taut):
         """Eq. 4 with the active constraints (taut cables, locked motors)."""
-        p, v, w = x[0:3], x[3:6], x[9:12]
+        v, w = x[3:6], x[9:12]
         rho, V, phi = self._gap(x)
         Q = np.concatenate([self.m * self.g + self.external_force_N, torque - self._friction(w)])
         free = ~self.brakes
