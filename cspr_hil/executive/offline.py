@@ -43,6 +43,76 @@ class RunResult:
     info: dict = field(default_factory=dict)
 
 
+class _Encoders:
+    """What the drives report of the plant: ideal, or quantised to the encoder's increments."""
+
+    def __init__(self, plant: Plant, increments_per_rev: int):
+        self.plant = plant
+        self.q = (2 * np.pi / increments_per_rev) if increments_per_rev else 0.0
+
+    def __call__(self):
+        th, om = self.plant.motor_angle_rad, self.plant.motor_speed_rad_s
+        if self.q:
+            th = np.round(th / self.q) * self.q
+            om = np.round(om / self.q) * self.q  # increments per second
+        return th, om
+
+
+def _settle(step: ControlStep, plant: Plant, measure: _Encoders, cfg: Config, controller: ControllerConfig,
+            p0, applied, actuation_delay: bool):
+    """The gateway's enable after the brakes open: hold the load still at ``p0`` and estimate its
+    mass from the torque that acted (V T = m g). ``applied`` (the torque acting when delayed) is
+    updated in place. Returns the pose, speed and tension to start tracking from, the estimate
+    (None if none or implausible) and the number of settle cycles."""
+    rig, Ts = cfg.rig, controller.period_s
+    _, V0 = unit_vectors(rig.anchors, p0)
+    t_prev = tensions_for_acceleration(V0, rig.load.mass_kg, rig.gravity)     # at rest: V T = m g
+    applied[:] = step.eq22.hold(t_prev)          # torque acting during the first cycle when delayed
+    v0 = np.zeros(3)
+    estimate, settle_cycles = None, 0
+    if controller.mass_estimate == "off":
+        return p0, v0, t_prev, estimate, settle_cycles
+    step.capture_hold(p0)
+    rest = RestMassEstimate(rig.gravity, Ts)
+    acted = applied.copy()                       # the torque of the interval just finished (6077h)
+    for settle_cycles in range(1, int(SETTLE_MAX_S / Ts) + 1):
+        p0, v0 = step.sense(*measure())
+        step.estimate_tension(acted, measure()[1])
+        t_prev, torque = step.hold(p0, v0)
+        estimate = rest.step(v0, step.hold_error_m, step.V, step.tension_estimate_N)
+        if estimate is not None:
+            if estimate.plausible(rig.load.mass_kg):
+                step.set_mass(estimate.mass_kg, model=controller.mass_estimate == "model")
+            else:
+                warnings.warn(f"mass estimated at rest {estimate.mass_kg:.4f} kg is implausible against the nominal "
+                              f"{rig.load.mass_kg} kg: not used", ReferenceWarning, stacklevel=3)
+                estimate = None
+            break
+        acted[:] = applied if actuation_delay else torque
+        plant.step(acted, Ts)
+        applied[:] = torque
+    t_prev = t_prev.copy()
+    applied[:] = step.eq22.hold(t_prev)
+    return p0, v0, t_prev, estimate, settle_cycles
+
+
+def _record(log: RunLog, k: int, Ts: float, plant: Plant, traj: Trajectory, res, torque) -> None:
+    """The sample of cycle k: the plant's true state beside what the controller commanded."""
+    log.t_s[k] = k * Ts
+    log.position_m[k] = plant.position_m
+    log.velocity_m_s[k] = plant.velocity_m_s
+    log.reference_m[k] = traj.pos[k]
+    log.tension_cmd_N[k] = res.tension_N
+    log.tension_actual_N[k] = plant.tension_N
+    log.torque_cmd_Nm[k] = torque
+    log.motor_angle_rad[k] = plant.motor_angle_rad
+    log.motor_speed_rad_s[k] = plant.motor_speed_rad_s
+    log.mpc_step_us[k] = res.step_us
+    log.qp_status[k] = int(res.status)
+    log.phase[k] = Phase.SCENARIO
+    log.count = k + 1
+
+
 def run_offline(cfg: Config, scenario: ScenarioConfig, controller: ControllerConfig, *,
                 encoder_increments_per_rev: int = 0, actuation_delay: bool = False,
                 progress=None, telemetry_factory=None) -> RunResult:
@@ -59,45 +129,11 @@ def run_offline(cfg: Config, scenario: ScenarioConfig, controller: ControllerCon
         warnings.warn(w, ReferenceWarning, stacklevel=2)
     step = ControlStep(rig, controller, traj, kin, actuation_delay=actuation_delay)
     plant = Plant(rig)
-    p0 = traj.pos[0]
-    plant.reset(p0)
-    q = (2 * np.pi / encoder_increments_per_rev) if encoder_increments_per_rev else 0.0
-
-    def measure():
-        th, om = plant.motor_angle_rad, plant.motor_speed_rad_s
-        if q:
-            th = np.round(th / q) * q
-            om = np.round(om / q) * q  # increments per second
-        return th, om
-
-    _, V0 = unit_vectors(rig.anchors, p0)
-    t_prev = tensions_for_acceleration(V0, rig.load.mass_kg, rig.gravity)     # at rest: V T = m g
-    applied = step.eq22.hold(t_prev).copy()      # torque acting during the first cycle when delayed
-    v0 = np.zeros(3)
-    estimate, settle_cycles = None, 0
-    if controller.mass_estimate != "off":
-        # the gateway's enable after the brakes open: hold the load still, estimate its mass
-        step.capture_hold(p0)
-        rest = RestMassEstimate(rig.gravity, Ts)
-        acted = applied.copy()                   # the torque of the interval just finished (6077h)
-        for settle_cycles in range(1, int(SETTLE_MAX_S / Ts) + 1):
-            p0, v0 = step.sense(*measure())
-            step.estimate_tension(acted, measure()[1])
-            t_prev, torque = step.hold(p0, v0)
-            estimate = rest.step(v0, step.hold_error_m, step.V, step.tension_estimate_N)
-            if estimate is not None:
-                if estimate.plausible(rig.load.mass_kg):
-                    step.set_mass(estimate.mass_kg, model=controller.mass_estimate == "model")
-                else:
-                    warnings.warn(f"mass estimated at rest {estimate.mass_kg:.4f} kg is implausible against the nominal "
-                                  f"{rig.load.mass_kg} kg: not used", ReferenceWarning, stacklevel=2)
-                    estimate = None
-                break
-            acted[:] = applied if actuation_delay else torque
-            plant.step(acted, Ts)
-            applied[:] = torque
-        t_prev = t_prev.copy()
-        applied[:] = step.eq22.hold(t_prev)
+    plant.reset(traj.pos[0])
+    measure = _Encoders(plant, encoder_increments_per_rev)
+    applied = np.zeros(3)
+    p0, v0, t_prev, estimate, settle_cycles = _settle(step, plant, measure, cfg, controller, traj.pos[0],
+                                                      applied, actuation_delay)
     step.reset(p0, v0, t_prev)
     log = RunLog(n)
     telemetry = telemetry_factory(log, ref) if telemetry_factory is not None else None
@@ -110,20 +146,7 @@ def run_offline(cfg: Config, scenario: ScenarioConfig, controller: ControllerCon
         res, torque = step.track(k, p, v)
         if not res.ok:
             raise SolverError(f"QP failed at step {k} (t = {k * Ts:.3f} s): status {res.status.name}; try --solver hildreth or check the controller profile")
-        # record the sample of cycle k
-        log.t_s[k] = k * Ts
-        log.position_m[k] = plant.position_m
-        log.velocity_m_s[k] = plant.velocity_m_s
-        log.reference_m[k] = traj.pos[k]
-        log.tension_cmd_N[k] = res.tension_N
-        log.tension_actual_N[k] = plant.tension_N
-        log.torque_cmd_Nm[k] = torque
-        log.motor_angle_rad[k] = plant.motor_angle_rad
-        log.motor_speed_rad_s[k] = plant.motor_speed_rad_s
-        log.mpc_step_us[k] = res.step_us
-        log.qp_status[k] = int(res.status)
-        log.phase[k] = Phase.SCENARIO
-        log.count = k + 1
+        _record(log, k, Ts, plant, traj, res, torque)
         if telemetry is not None:
             telemetry.publish(k)
         if actuation_delay:
@@ -144,10 +167,10 @@ def run_offline(cfg: Config, scenario: ScenarioConfig, controller: ControllerCon
         "mpc_step_p99_us": float(np.percentile(steps_us, 99)),
         "wall_s": wall,
         "realtime_factor": (n * Ts) / wall,
+        "reference_warnings": warns, "mass_nominal_kg": rig.load.mass_kg, "mass_estimate": controller.mass_estimate,
+        "mass_estimate_kg": estimate.mass_kg if estimate else None,
+        "mass_estimate_residual_N": estimate.residual_N if estimate else None, "settle_cycles": settle_cycles,
     })
-    m.update({"reference_warnings": warns, "mass_nominal_kg": rig.load.mass_kg, "mass_estimate": controller.mass_estimate,
-              "mass_estimate_kg": estimate.mass_kg if estimate else None,
-              "mass_estimate_residual_N": estimate.residual_N if estimate else None, "settle_cycles": settle_cycles})
     info = {"actuation_delay": actuation_delay}
     if telemetry is not None:
         info["telemetry"] = telemetry.close()
