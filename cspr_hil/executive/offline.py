@@ -22,7 +22,11 @@ import numpy as np
 
 from cspr_hil.config import Config, ControllerConfig, ScenarioConfig
 from cspr_hil.control.estimation import RestMassEstimate
-from cspr_hil.control.kinematics import CableKinematics, tensions_for_acceleration, unit_vectors
+from cspr_hil.control.kinematics import (
+    CableKinematics,
+    tensions_for_acceleration,
+    unit_vectors,
+)
 from cspr_hil.control.metrics import summarize
 from cspr_hil.control.references import build_reference
 from cspr_hil.control.step import ControlStep
@@ -30,7 +34,6 @@ from cspr_hil.control.trajectory import Trajectory, build_trajectory, check_refe
 from cspr_hil.errors import ReferenceWarning, SolverError
 from cspr_hil.runlog import Phase, RunLog
 from cspr_hil.sim.plant import Plant
-
 
 SETTLE_MAX_S = 2.0          # the held load must come to rest within this (as the gateway's enable)
 
