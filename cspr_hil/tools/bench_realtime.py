@@ -19,6 +19,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -165,14 +166,23 @@ def realtime_run(cfg: Config, rate_hz: float, seconds: float, *, mode: str = "in
     return res
 
 
-def realtime_matrix(cfg: Config, seconds: float) -> list[dict]:
+MATRIX = [(500.0, "in-process", False), (500.0, "process", False), (1000.0, "in-process", False),
+          (1000.0, "process", False), (500.0, "in-process", False), (500.0, "in-process", True)]
+"""(rate, emulator, telemetry) of each run of :func:`realtime_matrix`; the last two: telemetry off/on, back to back."""
+
+
+def realtime_matrix(cfg: Config, seconds: float, progress: Callable[[int, int, str], None] | None = None) -> list[dict]:
+    """The runs of :data:`MATRIX`, ``seconds`` each. ``progress(i, n, label)`` is called before
+    each run (between runs only: nothing runs beside the loop) and with i == n at the end."""
     rows = []
+    n = len(MATRIX)
     with tempfile.TemporaryDirectory(prefix="cspr-bench-") as d:
         tmp = Path(d)
-        for rate in (500.0, 1000.0):
-            for mode in ("in-process", "process"):
-                rows.append(realtime_run(cfg, rate, seconds, mode=mode, wire_time=(mode == "process"), tmp=tmp))
-        # telemetry on/off at 500 Hz in-process, back to back
-        rows.append(realtime_run(cfg, 500.0, seconds, mode="in-process", tmp=tmp))
-        rows.append(realtime_run(cfg, 500.0, seconds, mode="in-process", telemetry_file=tmp / "bench.rrd", tmp=tmp))
+        for i, (rate, mode, telemetry) in enumerate(MATRIX):
+            if progress is not None:
+                progress(i, n, f"{rate:.0f} Hz, emulator {mode}, telemetry {'on' if telemetry else 'off'}, {seconds:g} s")
+            rows.append(realtime_run(cfg, rate, seconds, mode=mode, wire_time=(mode == "process"), tmp=tmp,
+                                     telemetry_file=tmp / "bench.rrd" if telemetry else None))
+        if progress is not None:
+            progress(n, n, "done")
     return rows

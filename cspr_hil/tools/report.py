@@ -49,15 +49,21 @@ def resolve_profile(cfg: Config, spec: str) -> ControllerConfig:
 
 
 def run_report(cfg: Config, profiles: list[str], scenarios: list[str], engines: dict[str, Callable],
-               out_dir: Path) -> tuple[Path, Path, list[dict]]:
-    """Each engine maps (cfg, scenario_cfg, controller_cfg) -> metrics dict."""
+               out_dir: Path, progress: Callable[[int, int, str], None] | None = None) -> tuple[Path, Path, list[dict]]:
+    """Each engine maps (cfg, scenario_cfg, controller_cfg) -> metrics dict. ``progress(i, n, label)``
+    is called before each of the n runs (and with i == n at the end)."""
     rows = []
+    n = len(engines) * len(scenarios) * len(profiles)
     for eng_name, engine in engines.items():
         for sc in scenarios:
             for spec in profiles:
+                if progress is not None:
+                    progress(len(rows), n, f"{eng_name} | {sc} | {spec}")
                 cc = resolve_profile(cfg, spec)
                 m = engine(cfg, cfg.scenario(sc), cc)
                 rows.append({"engine": eng_name, "scenario": sc, "profile": spec, **m})
+    if progress is not None:
+        progress(n, n, "table and figure")
     out_dir.mkdir(parents=True, exist_ok=True)
     md = out_dir / "report.md"
     lines = ["| engine | scenario | profile | RMS contour [m] | max contour [m] | overshoot [m] | tension range [N] | bounds held | MPC step median [us] |",
@@ -172,7 +178,8 @@ def run_mismatch_report(cfg: Config, profile: str, scenarios: list[str], engines
                         modes: tuple[str, ...] = MISMATCH_MODES, cases: list[str] | None = None,
                         progress=None) -> tuple[Path, list[dict]]:
     """Every mismatch case x scenario x engine x mode; a markdown table of the RMS contour error
-    relative to the nominal plant (same scenario, engine and mode), bounds, stop displacement."""
+    relative to the nominal plant (same scenario, engine and mode), bounds, stop displacement.
+    ``progress(i, n, label)`` is called before each of the n runs."""
     import tempfile  # noqa: PLC0415
 
     base_cc = resolve_profile(cfg, profile)
@@ -184,6 +191,7 @@ def run_mismatch_report(cfg: Config, profile: str, scenarios: list[str], engines
     if "nominal" not in names:
         names = ["nominal"] + names
     rows = []
+    total = len(names) * len(modes) * len(engines) * len(scenarios)
     for case in names:
         rig = plant_rig(cfg.rig, all_cases[case])
         ccfg = dataclasses.replace(cfg, rig=rig)
@@ -200,7 +208,7 @@ def run_mismatch_report(cfg: Config, profile: str, scenarios: list[str], engines
             for eng in engines:
                 for sc in scenarios:
                     if progress is not None:
-                        progress(f"{case} | {mode} | {eng} | {sc}")
+                        progress(len(rows), total, f"{case} | {mode} | {eng} | {sc}")
                     try:
                         m = _mismatch_run(run_cfg, sc, cc, eng)
                         err = None
