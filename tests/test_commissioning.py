@@ -174,7 +174,7 @@ def test_commissioning_brakes_a_runaway_at_once(config_copy):
 # a zero you can trust
 # ---------------------------------------------------------------------------------------------
 def test_zero_saved_at_home_then_a_start_away_from_home_is_refused(config_copy, capsys):
-    assert main(["zero", "--emulate", "--config", str(config_copy)]) == 1          # needs --at-home
+    assert main(["zero", "--emulate", "--config", str(config_copy)]) == 2          # needs --at-home (refused before any bus)
     capsys.readouterr()
     assert main(["zero", "--emulate", "--at-home", "--config", str(config_copy)]) == 0
     z = load_zero(config_copy / ZERO_FILE, load_config(config_copy).drives, (0.0, 0.311, -1.0))

@@ -84,7 +84,7 @@ def test_signal_mid_run_safe_stop_and_complete_files(tmp_path, sig):
         time.sleep(0.05)
     p.send_signal(sig)
     stdout, stderr = p.communicate(timeout=60)
-    assert p.returncode == 3, stderr[-2000:]
+    assert p.returncode == {"SIGINT": 130, "SIGTERM": 143}[sig.name], stderr[-2000:]   # stopped on request
     out = json.loads(stdout.strip().splitlines()[-1])
     assert f"{sig.name} received" in out["stop_reason"]
     cycles = out["cycles"]
@@ -118,6 +118,6 @@ def test_reference_out_of_box_refused_before_any_bus(tmp_path):
     sc.write_text('kind = "line"\noffset_m = [0.0, 0.0, -0.8]\nmove_s = 2.0\ndwell_before_s = 0.5\n')
     r = subprocess.run(CLI + ["run", "--scenario", str(sc), "--interface", "socketcan", "--channel", "vcan0"],
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 1
+    assert r.returncode == 2                    # the input refused before any bus
     assert re.search(r"leaves the workspace box .* at t = \d+\.\d+ s, point \[", r.stderr)
     assert "cannot open" not in r.stderr
