@@ -584,6 +584,9 @@ def selected_bus(cfg, args):
     emulate = getattr(args, "emulate", None)
     if emulate is None:
         emulate = bus.emulate and changes.get("interface", bus.interface) == "virtual"
+    if changes.get("interface") == "remote" and not _has_remote():
+        raise ConfigError("--interface", "remote", "python-can's 'remote' interface comes with python-can-remote, which "
+                          f"is not installed: {REMOTE_EXTRA}")
     try:
         bus = dataclasses.replace(bus, emulate=False, **changes)
     except ValueError as e:                       # a bad -i/-b, refused as bus.toml's would be
@@ -592,10 +595,6 @@ def selected_bus(cfg, args):
         if opt is None or key not in changes:
             raise ConfigError(str(cfg.directory / "bus.toml"), key, str(e)) from None
         raise ConfigError(opt, str(changes[key]), str(e)) from None
-    if bus.interface == "remote" and not _has_remote():
-        raise ConfigError("--interface" if "interface" in changes else str(cfg.directory / "bus.toml"), "remote",
-                          f"python-can's 'remote' interface comes with python-can-remote, which is not installed: "
-                          f"{REMOTE_EXTRA}")
     return bus, bool(emulate)
 
 

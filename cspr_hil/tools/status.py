@@ -6,9 +6,8 @@ end the command line prints it once more with the stop reason.
 
 The control process does no work for it during the run: before the run its
 :class:`~cspr_hil.runlog.RunLog` is put in shared memory (as the telemetry does) and a child
-process (``python -m cspr_hil.tools.status``) reads the published rows from there, at
-``SCHED_IDLE`` (it runs only on a CPU that has nothing else to do). No thread, no lock, no I/O
-and no GIL in the control process; the child ends when its stdin closes (the run is over, or
+process (``python -m cspr_hil.tools.status``) reads the published rows from there, at nice 19
+(SCHED_BATCH). No thread, no lock, no I/O and no GIL in the control process; the child ends when its stdin closes (the run is over, or
 the control process died).
 """
 from __future__ import annotations
@@ -157,13 +156,17 @@ class LiveStatus:
 # the child process
 # ---------------------------------------------------------------------------------------------
 def _lower_priority() -> None:
+    """nice 19 under SCHED_BATCH, as the telemetry process (nice 10): a loop at SCHED_FIFO always
+    preempts it; next to a loop at SCHED_OTHER it gets about 1.5 % of a CPU when both want one
+    (it needs about 0.1 %: a few reads of shared memory and one short write, 4 times a second)."""
     try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
     except (AttributeError, OSError):
-        try:
-            os.nice(19)
-        except OSError:
-            pass
+        pass
+    try:
+        os.nice(19 - os.nice(0))
+    except OSError:
+        pass
 
 
 def _width() -> int:
