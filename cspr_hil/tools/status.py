@@ -110,7 +110,8 @@ class LiveStatus:
         try:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "cspr_hil.tools.status", name, str(log.capacity), str(self.scenario_total),
-                 self.name], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None, close_fds=True)
+                 self.name], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None, close_fds=True,
+                start_new_session=True)          # a Ctrl-C is the control process's to handle, not the child's
         except OSError as e:
             self.error = f"cannot start the status process ({e})"
             return False
