@@ -335,13 +335,23 @@ def _progress(enabled: bool, total_label: str):
 
     def cb(k, n):
         if bar["bar"] is None:
-            bar["bar"] = tqdm(total=n, desc=total_label, unit="cycle", leave=False, file=sys.stderr)
+            bar["bar"] = tqdm(total=n, desc=total_label, unit="cycle", leave=False, file=sys.stderr, **_tqdm_size())
         bar["bar"].n = k
         bar["bar"].refresh()
         if k + 100 >= n:
             bar["bar"].close()
 
     return cb
+
+
+def _tqdm_size() -> dict:
+    """tqdm follows the terminal's size; one that says 0 x 0 (script(1) without a terminal) would
+    hide the bar (tqdm hides bars below the last row): 100 x 24 then."""
+    try:
+        size = os.get_terminal_size(sys.stderr.fileno())
+    except OSError:
+        size = os.terminal_size((0, 0))
+    return {"dynamic_ncols": True} if size.columns > 0 and size.lines > 0 else {"ncols": 100, "nrows": 24}
 
 
 def _on_tty(args) -> bool:
@@ -358,7 +368,7 @@ class _Steps:
         if enabled:
             from tqdm import tqdm  # noqa: PLC0415
 
-            self.bar = tqdm(total=total, desc=desc, unit=unit, leave=False, file=sys.stderr, dynamic_ncols=True)
+            self.bar = tqdm(total=total, desc=desc, unit=unit, leave=False, file=sys.stderr, **_tqdm_size())
 
     def __call__(self, i: int, n: int, label: str) -> None:
         if self.bar is not None:
