@@ -841,7 +841,7 @@ def cmd_view(args) -> int:
 
 
 def _report_progress(args, desc: str):
-    """A tqdm bar on a terminal; elsewhere (CI) one line per run on stderr, or nothing (``quiet``)."""
+    """A tqdm bar over the report's runs on a terminal (``bar.bar`` is None elsewhere)."""
     return _Steps(_on_tty(args), 1, desc, "run")
 
 
@@ -1253,7 +1253,7 @@ def _where(e: CsprError, args) -> str:
             return f"{args.command} {opt}" if getattr(args, "command", None) else opt
         return f"{e.file}: {e.key}" if e.key else e.file
     if isinstance(e, (TrajectoryError, KinematicsError)) and getattr(args, "scenario", None):
-        return f"--scenario {args.scenario}"
+        return f"{args.command} --scenario {args.scenario}"
     return ""
 
 
