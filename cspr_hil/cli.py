@@ -1293,6 +1293,8 @@ def _usage_line(e: UsageError, argv: list[str], parsers: dict) -> tuple[str, str
         sub = next((a for a in argv if a in parsers), None)
         prog = parsers[sub].prog if sub else prog
     help_cmd = f"{prog} --help"
+    if where == "COMMAND":
+        return f"unknown command: {msg.removeprefix('invalid choice: ')}; see `{help_cmd}`", "COMMAND"
     return f"option refused ({where}): {msg}; see `{help_cmd}`" if where else f"{msg}; see `{help_cmd}`", where
 
 
