@@ -55,6 +55,46 @@ def _positive(value, key: str) -> None:
     _require(bool(np.all(np.isfinite(arr)) and np.all(arr > 0)), key, f"must be positive and finite, got {value!r}")
 
 
+MAX_EXTENT_M = 100.0          # no coordinate of a lab rig lies this far from its origin: a unit slip (mm for m)
+MAX_DRUM_RADIUS_M = 1.0       # a drum radius in metres (0.036, not 36 mm)
+MAX_TENSION_N = 1e5           # 100 kN: beyond any cable of a lab rig
+MIN_PERIOD_S = 5e-4           # faster than 2 kHz no CiA 402 CST cycle of three drives fits a 1 Mbit/s bus (the
+                              # SYNC and the drives' PDOs alone are over 600 bits)
+MAX_PERIOD_S = 0.1
+UNSIGNED32_MAX = 0xFFFFFFFF
+# the unit of 6076h (rated torque) of each vendor profile (cspr_hil.drivers.profiles asserts it)
+PROFILE_RATED_TORQUE_UNIT = {"cia402": "mNm", "epos4": "uNm"}
+INTEGER16_MAX = 0x7FFF        # 6071h target torque, per mille: the most a torque command can be
+
+
+def _in_metres(value, key: str, limit: float = MAX_EXTENT_M) -> None:
+    """A position in metres: finite and within ``limit`` of the origin on every axis (a value
+    of hundreds is a length in millimetres)."""
+    arr = np.atleast_1d(np.asarray(value, dtype=float))
+    _require(bool(np.all(np.isfinite(arr))), key, f"must be finite, got {value!r}")
+    worst = float(np.max(np.abs(arr))) if arr.size else 0.0
+    _require(worst <= limit, key, f"{worst:g} m is no coordinate of this rig (more than {limit:g} m from its origin): "
+             f"positions are in metres (a value in millimetres? divide by 1000)")
+
+
+def can_frame_bits(dlc: int) -> int:
+    """Worst-case bits on the wire of a classic base-format CAN data frame with ``dlc`` bytes:
+    47 + 8n bits plus the stuff bits over the 34 + 8n stuffed ones, floor((34 + 8n - 1) / 4)
+    (:func:`cspr_hil.drivers.bus.frame_bits` is this)."""
+    n = 8 * dlc
+    return 47 + n + (34 + n - 1) // 4
+
+
+def interpolation_code(period_s: float) -> tuple[int, int] | None:
+    """60C2h (value UNSIGNED8 1..255, power of ten INTEGER8) for a control period: 2 ms ->
+    (2, -3), 500 us -> (5, -4); None when no such pair gives the period (60C2h cannot hold it)."""
+    for exponent in range(0, -7, -1):
+        value = round(period_s / 10.0 ** exponent)
+        if 1 <= value <= 255 and abs(value * 10.0 ** exponent - period_s) <= 1e-9 * period_s:
+            return value, exponent
+    return None
+
+
 def _nonneg(value, key: str) -> None:
     arr = np.atleast_1d(np.asarray(value, dtype=float))
     _require(bool(np.all(np.isfinite(arr)) and np.all(arr >= 0)), key, f"must be >= 0 and finite, got {value!r}")
@@ -72,7 +112,8 @@ class Geometry:
 
     def __post_init__(self):
         a = np.asarray(self.anchors_m)
-        _require(bool(np.all(np.isfinite(a))), "anchors_m", "must be finite")
+        _in_metres(a, "anchors_m")
+        _in_metres(self.home_m, "home_m")
         normal = np.cross(a[1] - a[0], a[2] - a[0])
         scale = max(np.linalg.norm(a[1] - a[0]) * np.linalg.norm(a[2] - a[0]), 1e-12)
         _require(np.linalg.norm(normal) / scale > 1e-3, "anchors_m", "the three anchors are collinear (or coincide): the robot has no workspace; move one anchor off the line")
@@ -99,6 +140,13 @@ class Motors:
         _positive(self.inertia_kgm2, "inertia_kgm2")
         _nonneg(self.viscous_friction_Nms_per_rad, "viscous_friction_Nms_per_rad")
         _positive(self.drum_radius_m, "drum_radius_m")
+        _drum_radius(self.drum_radius_m, "drum_radius_m")
+
+
+def _drum_radius(value, key: str) -> None:
+    r = float(np.max(np.asarray(value, dtype=float)))
+    _require(r <= MAX_DRUM_RADIUS_M, key, f"a drum radius of {r:g} m? radii are in metres (0.036 for 36 mm), at most "
+             f"{MAX_DRUM_RADIUS_M:g} m")
 
 
 @dataclass(frozen=True)
@@ -111,6 +159,9 @@ class Cables:
     def __post_init__(self):
         _nonneg(self.tension_min_N, "tension_min_N")
         _positive(self.tension_max_N, "tension_max_N")
+        _require(self.tension_max_N <= MAX_TENSION_N, "tension_max_N", f"{self.tension_max_N:g} N is beyond any cable of "
+                 f"a lab rig (at most {MAX_TENSION_N:g} N); T_max is in newtons and must be what the drives can pull "
+                 f"(drum torque limit / drum radius)")
         _require(self.tension_min_N < self.tension_max_N, "tension_min_N", f"must be below tension_max_N ({self.tension_min_N} >= {self.tension_max_N})")
 
 
@@ -123,6 +174,8 @@ class Workspace:
 
     def __post_init__(self):
         lo, hi = np.asarray(self.min_m), np.asarray(self.max_m)
+        _in_metres(lo, "min_m")
+        _in_metres(hi, "max_m")
         _require(bool(np.all(lo < hi)), "min_m", f"must be below max_m on every axis ({self.min_m} vs {self.max_m})")
 
     def contains(self, p) -> bool:
@@ -159,9 +212,10 @@ class PlantParams:
         _nonneg(self.coulomb_friction_Nm, "coulomb_friction_Nm")
         if self.drum_radius_m is not None:
             _positive(self.drum_radius_m, "drum_radius_m")
+            _drum_radius(self.drum_radius_m, "drum_radius_m")
         if self.anchors_m is not None:
             a = np.asarray(self.anchors_m, dtype=float)
-            _require(bool(np.all(np.isfinite(a))), "anchors_m", "must be finite")
+            _in_metres(a, "anchors_m")
             normal = np.cross(a[1] - a[0], a[2] - a[0])
             scale = max(np.linalg.norm(a[1] - a[0]) * np.linalg.norm(a[2] - a[0]), 1e-12)
             _require(np.linalg.norm(normal) / scale > 1e-3, "anchors_m", "the three anchors are collinear (or coincide): move one anchor off the line")
@@ -180,8 +234,36 @@ class RigConfig:
 
     def __post_init__(self):
         _positive(self.gravity_m_s2, "gravity_m_s2")
+        _require(0.1 <= self.gravity_m_s2 <= 100.0, "gravity_m_s2", f"{self.gravity_m_s2:g} m/s^2 is no gravity (9.81 on "
+                 f"Earth): it is in m/s^2")
         if not self.workspace.contains(self.geometry.home_m):
             raise _Invalid("geometry.home_m", f"{self.geometry.home_m} is outside the workspace box {self.workspace.min_m}..{self.workspace.max_m}")
+        a, home = np.asarray(self.geometry.anchors_m, float), np.asarray(self.geometry.home_m, float)
+        # the load hangs at home on three pulling cables: V(p) T = m g has T > 0 (Eq. 1 at rest)
+        u = a - home
+        u = u / np.linalg.norm(u, axis=1, keepdims=True)
+        try:
+            T = np.linalg.solve(u.T, np.array([0.0, 0.0, self.load.mass_kg * self.gravity_m_s2]))
+        except np.linalg.LinAlgError:
+            T = np.full(3, -1.0)
+        if not np.all(T > 0):
+            k = int(np.argmin(T))
+            raise _Invalid("geometry.home_m", f"the load cannot hang at home {tuple(self.geometry.home_m)} m: cable {k + 1} "
+                           f"would have to push ({T[k]:.3g} N by Eq. 1 at rest); home lies below the anchors (z up) and "
+                           f"inside their triangle")
+        # the box stays on home's side of the anchor plane (crossing it passes a singular pose)
+        n = np.cross(a[1] - a[0], a[2] - a[0])
+        n = n / np.linalg.norm(n)
+        if np.dot(n, home - a[0]) < 0:
+            n = -n
+        lo, hi = np.asarray(self.workspace.min_m, float), np.asarray(self.workspace.max_m, float)
+        nearest = np.where(n > 0, lo, hi)             # the corner of the box nearest the plane (or beyond it)
+        if np.dot(n, nearest - a[0]) <= 0:
+            axis = int(np.argmax(np.abs(n)))
+            key = "workspace.min_m" if n[axis] > 0 else "workspace.max_m"
+            raise _Invalid(key, f"the workspace box {self.workspace.min_m}..{self.workspace.max_m} reaches the anchor "
+                           f"plane (the plane of the three anchors): there the cables are coplanar and the pose singular; "
+                           f"keep the box on the load's side of it")
 
     # Convenience arrays (computed, never stored state)
     @property
@@ -201,6 +283,18 @@ class RigConfig:
     def plant_friction(self) -> np.ndarray:
         v = self.plant.viscous_friction_Nms_per_rad
         return np.asarray(self.motors.viscous_friction_Nms_per_rad if v is None else v, dtype=float)
+
+
+def check_period(period_s: float, key: str = "period_s") -> None:
+    """A control period the bus and the drives allow: MIN_PERIOD_S..MAX_PERIOD_S, and one 60C2h
+    (value 1..255 x 10^e s) and 1006h (whole microseconds) hold exactly."""
+    _positive(period_s, key)
+    _require(MIN_PERIOD_S <= period_s <= MAX_PERIOD_S, key,
+             f"{period_s:g} s is not a control period of this gateway: {MIN_PERIOD_S * 1e3:g} ms..{MAX_PERIOD_S:g} s "
+             f"(faster than {1 / MIN_PERIOD_S:.0f} Hz the SYNC and the three drives' PDOs do not fit a 1 Mbit/s CAN bus)")
+    _require(interpolation_code(period_s) is not None, key,
+             f"{period_s:g} s cannot be written to the drives' 60C2h (interpolation period: value 1..255 x 10^e s): "
+             f"choose a whole number of 1 ms, 100 us or 10 us steps (e.g. 0.002)")
 
 
 # --------------------------------------------------------------------------------------------
@@ -241,8 +335,7 @@ class ControllerConfig:
     description: str = ""
 
     def __post_init__(self):
-        _positive(self.period_s, "period_s")
-        _require(self.period_s <= 0.1, "period_s", f"{self.period_s} s is not a control period (at most 0.1 s)")
+        check_period(self.period_s, "period_s")
         _require(self.prediction_horizon >= 1, "prediction_horizon", "must be >= 1")
         _require(self.control_horizon >= 1, "control_horizon", "must be >= 1")
         _require(self.control_horizon <= self.prediction_horizon, "control_horizon", f"N_c = {self.control_horizon} must not exceed N_p = {self.prediction_horizon}")
@@ -257,6 +350,10 @@ class ControllerConfig:
         1 kHz is too short for this load and the loop goes unstable)."""
         if period_s == self.period_s:
             return self
+        try:
+            check_period(period_s, "period_s")
+        except _Invalid as e:
+            raise ConfigError("control rate", "period_s", f"1 / rate = {period_s:g} s: {e}") from None
         Np = max(self.control_horizon, int(round(self.prediction_horizon * self.period_s / period_s)))
         return dataclasses.replace(self, period_s=period_s, prediction_horizon=Np)
 
@@ -294,6 +391,9 @@ class ScenarioConfig:
     file: str = ""
 
     def __post_init__(self):
+        for k in ("start_m", "offset_m", "radius_m", "amplitude_m"):
+            if getattr(self, k) is not None:
+                _in_metres(getattr(self, k), k)
         _nonneg(self.dwell_before_s, "dwell_before_s")
         _nonneg(self.dwell_after_s, "dwell_after_s")
         _nonneg(self.duration_s, "duration_s")
@@ -362,6 +462,18 @@ DRIVE_PROFILES = ("cia402", "epos4")          # cspr_hil.drivers.profiles holds 
 SHIPPED_EDS = str(DEFAULT_CONFIG_DIR / "cspr_drive.eds")
 
 
+def _gear_fits_6091(gear: float, key: str) -> None:
+    """6091h holds the gear as motor revolutions (sub1) per shaft revolutions (sub2), both
+    UNSIGNED32: the ratio must be such a fraction to 1e-9."""
+    from fractions import Fraction  # noqa: PLC0415
+
+    ok = 1.0 / UNSIGNED32_MAX <= gear <= UNSIGNED32_MAX
+    if ok:
+        f = Fraction(gear).limit_denominator(max(1, int(UNSIGNED32_MAX / max(gear, 1.0))))
+        ok = f.numerator <= UNSIGNED32_MAX and f.denominator <= UNSIGNED32_MAX and abs(float(f) - gear) <= 1e-9 * gear
+    _require(ok, key, f"{gear:g} does not fit 6091h (motor revolutions / shaft revolutions, both UNSIGNED32)")
+
+
 @dataclass(frozen=True)
 class DriveSettings:
     """One drive: its node id, the vendor profile, its own EDS/DCF, polarity, units and limits.
@@ -401,9 +513,12 @@ class DriveSettings:
         if self.polarity_object is not None:
             _require(self.polarity_object in (0, 0x40, 0x80, 0xC0), "polarity_object", "607Eh: 0, 0x40, 0x80 or 0xC0")
         if self.encoder_increments_per_rev is not None:
-            _require(4 <= self.encoder_increments_per_rev <= 2**32 - 1, "encoder_increments_per_rev", "must be 4..2^32-1")
+            _require(4 <= self.encoder_increments_per_rev <= UNSIGNED32_MAX, "encoder_increments_per_rev",
+                     f"must fit 608Fh:01 (UNSIGNED32): 4..2^32-1 increments per motor revolution, got "
+                     f"{self.encoder_increments_per_rev}")
         if self.gear_ratio is not None:
             _positive(self.gear_ratio, "gear_ratio")
+            _gear_fits_6091(self.gear_ratio, "gear_ratio")
         if self.rated_torque is not None:
             _require(1 <= self.rated_torque <= 2**32 - 1, "rated_torque", "must fit 6076h (UINT32, > 0)")
         if self.max_torque_permille is not None:
@@ -414,8 +529,12 @@ class DriveSettings:
             _require(1 <= self.torque_slope_permille_per_s <= 2**32 - 1, "torque_slope_permille_per_s", "must fit 6087h (UINT32, > 0)")
         _require(1 <= self.heartbeat_producer_ms <= 65535, "heartbeat_producer_ms", "1..65535")
         _require(1 <= self.heartbeat_consumer_ms <= 65535, "heartbeat_consumer_ms", "1..65535")
-        _require(-32768 <= self.abort_connection_option <= 32767, "abort_connection_option", "INT16")
-        _require(-32768 <= self.quick_stop_option <= 32767, "quick_stop_option", "INT16")
+        _require(-32768 <= self.abort_connection_option <= 3, "abort_connection_option",
+                 f"6007h (INTEGER16) is 0 no action, 1 fault, 2 disable voltage, 3 quick stop, or a negative "
+                 f"manufacturer-specific code; {self.abort_connection_option} is reserved")
+        _require(-32768 <= self.quick_stop_option <= 8, "quick_stop_option",
+                 f"605Ah (INTEGER16) is 0..8 (CiA 402's quick stop option codes) or a negative manufacturer-specific "
+                 f"code; {self.quick_stop_option} is reserved")
 
     @property
     def rated_torque_Nm(self) -> float | None:
@@ -438,6 +557,9 @@ class DriveSettings:
         """Whether drives.toml (or the caller) set ``key`` for this drive."""
         return getattr(self, key) is not None
 
+
+MAX_MISSED_FEEDBACK = 50        # consecutive cycles without a drive's feedback, at most (0.1 s at 500 Hz)
+SDO_TIMEOUT_RANGE_S = (1e-3, 60.0)
 
 # the DrivesConfig keys that are not per drive (the [gateway] table)
 _GATEWAY_KEYS = ("velocity_source", "gateway_node_id", "gateway_heartbeat_ms", "feedback_timeout_s",
@@ -478,9 +600,16 @@ class DrivesConfig:
         _require(1 <= self.gateway_node_id <= 127, "gateway.gateway_node_id", "must be 1..127")
         _require(1 <= self.gateway_heartbeat_ms <= 65535, "gateway.gateway_heartbeat_ms", "1..65535")
         _positive(self.feedback_timeout_s, "gateway.feedback_timeout_s")
-        _require(self.max_missed_feedback >= 1, "gateway.max_missed_feedback", "must be >= 1")
+        _require(self.feedback_timeout_s <= MAX_PERIOD_S, "gateway.feedback_timeout_s",
+                 f"{self.feedback_timeout_s:g} s is no wait within a control cycle (at most {MAX_PERIOD_S:g} s; it is "
+                 f"capped at 0.75 Ts)")
+        _require(1 <= self.max_missed_feedback <= MAX_MISSED_FEEDBACK, "gateway.max_missed_feedback",
+                 f"must be 1..{MAX_MISSED_FEEDBACK} cycles (the rig runs blind meanwhile), got {self.max_missed_feedback}")
         _require(self.enable_timeout_cycles >= 1, "gateway.enable_timeout_cycles", "must be >= 1")
         _positive(self.sdo_timeout_s, "gateway.sdo_timeout_s")
+        _require(SDO_TIMEOUT_RANGE_S[0] <= self.sdo_timeout_s <= SDO_TIMEOUT_RANGE_S[1], "gateway.sdo_timeout_s",
+                 f"must be {SDO_TIMEOUT_RANGE_S[0]:g}..{SDO_TIMEOUT_RANGE_S[1]:g} s (a drive answers an SDO request "
+                 f"within a few ms), got {self.sdo_timeout_s:g}")
 
     @property
     def node_ids(self) -> tuple[int, int, int]:
@@ -641,7 +770,7 @@ class EmulatorConfig:
     def __post_init__(self):
         _nonneg(self.reply_delay_s, "reply_delay_s")
         if self.start_position_m is not None:
-            _require(bool(np.all(np.isfinite(self.start_position_m))), "start_position_m", "must be finite")
+            _in_metres(self.start_position_m, "start_position_m")
 
     def drive(self, name: str) -> EmulatedDrive:
         return self.drives.get(name) or EmulatedDrive()
@@ -665,14 +794,50 @@ class Config:
         return self.controllers[name]
 
     def scenario(self, name_or_file: str) -> ScenarioConfig:
+        """A scenario of ``scenarios/`` by name, or a .toml / .csv file; refused (ConfigError
+        naming the file and the key) when its extent leaves the workspace box of rig.toml."""
         if name_or_file in self.scenarios:
-            return self.scenarios[name_or_file]
+            sc = self.scenarios[name_or_file]
+            check_scenario_fits(sc, self.rig, str(self.directory / "scenarios" / f"{name_or_file}.toml"))
+            return sc
         path = Path(name_or_file)
         if path.suffix == ".toml" and path.exists():
-            return load_scenario_file(path)
+            sc = load_scenario_file(path)
+            check_scenario_fits(sc, self.rig, str(path))
+            return sc
         if path.suffix == ".csv" and path.exists():
             return ScenarioConfig(kind="csv", name=path.stem, file=str(path.resolve()))
         raise ConfigError(name_or_file, "", f"not a scenario name ({', '.join(sorted(self.scenarios))}) nor an existing .toml/.csv file")
+
+
+def check_scenario_fits(sc: ScenarioConfig, rig: RigConfig, file: str) -> None:
+    """The scenario's extent (its start, the end of a line or step, a circle's or lemniscate's
+    width, a Lissajous path's amplitudes) inside the workspace box: refused naming the key
+    (the path itself is checked sample by sample before the start, too)."""
+    ws = rig.workspace
+    start = np.asarray(rig.geometry.home_m if sc.start_m is None else sc.start_m, float)
+    box = f"the workspace box {ws.min_m}..{ws.max_m} of rig.toml"
+    if not ws.contains(start):
+        raise ConfigError(file, "start_m", f"the start {tuple(np.round(start, 4))} m is outside {box}")
+    if sc.kind in ("step", "line"):
+        end = start + np.asarray(sc.offset_m, float)
+        if not ws.contains(end):
+            raise ConfigError(file, "offset_m", f"the {sc.kind} ends at {tuple(np.round(end, 4))} m (start + offset_m), "
+                              f"outside {box}")
+        return
+    if sc.kind == "circle":
+        reach, key = np.array([sc.radius_m, sc.radius_m, 0.0]), "radius_m"
+    elif sc.kind == "lemniscate":
+        reach, key = np.array([sc.radius_m, sc.radius_m / 2, 0.0]), "radius_m"
+    elif sc.kind == "lissajous":
+        reach, key = np.asarray(sc.amplitude_m, float), "amplitude_m"
+    else:
+        return
+    for corner in (start - reach, start + reach):
+        if not ws.contains(corner):
+            raise ConfigError(file, key, f"the {sc.kind} about {tuple(np.round(start, 4))} m reaches "
+                              f"{tuple(np.round(corner, 4))} m ({key} = {getattr(sc, key)}), outside {box}: lengths "
+                              f"are in metres")
 
 
 # --------------------------------------------------------------------------------------------
@@ -749,8 +914,15 @@ def build(cls, table: dict, file: str, prefix: str = ""):
 
 def _read_toml(path: Path) -> dict:
     try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
+        data = Path(path).read_bytes()
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as e:
+            line = data[:e.start].count(b"\n") + 1
+            col = e.start - (data.rfind(b"\n", 0, e.start) + 1) + 1
+            raise ConfigError(str(path), "", f"not valid TOML: byte 0x{data[e.start]:02X} at line {line}, column {col} "
+                              f"is not UTF-8 text") from None
+        return tomllib.loads(text)
     except FileNotFoundError:
         raise ConfigError(str(path), "", "file not found; every config directory needs it (copy it from configs/)") from None
     except PermissionError as e:
@@ -830,7 +1002,76 @@ def load_config(directory: str | Path | None = None) -> Config:
     emulator = load_emulator(d / "emulator.toml", drives)
     controllers = _load_dir_of(ControllerConfig, d / "controllers")
     scenarios = _load_dir_of(ScenarioConfig, d / "scenarios", load_scenario_file)
+    check_tensions_against_drives(rig, drives, str(d / "rig.toml"))
+    _check_feedback_timeout(drives, bus, str(d / "bus.toml"))
+    if emulator.start_position_m is not None and not rig.workspace.contains(emulator.start_position_m):
+        raise ConfigError(str(d / "emulator.toml"), "start_position_m", f"{emulator.start_position_m} m is outside the "
+                          f"workspace box {rig.workspace.min_m}..{rig.workspace.max_m} of rig.toml")
     return Config(d, rig, bus, drives, emulator, controllers, scenarios)
+
+
+STATIC_TORQUE_MARGIN = 1.5    # = cspr_hil.executive.premotion.BRAKE_RELEASE_MARGIN (tests/test_bad_inputs.py checks)
+
+
+def static_tensions_N(rig: RigConfig, pose_m, mass_kg: float | None = None) -> np.ndarray:
+    """The cable tensions holding the load at rest at ``pose_m`` (Eq. 1: V(p) T = m g)."""
+    a, p = np.asarray(rig.geometry.anchors_m, float), np.asarray(pose_m, float)
+    u = (a - p) / np.linalg.norm(a - p, axis=1, keepdims=True)
+    m = rig.load.mass_kg if mass_kg is None else mass_kg
+    return np.linalg.solve(u.T, -m * rig.gravity)
+
+
+def drive_torque_limit_Nm(d: DriveSettings) -> float | None:
+    """The drum torque limit drives.toml sets for drive ``d`` (6076h x 6072h x gear, 6072h taken
+    up to what 6071h can command), or None where the drive's own values decide (read at bring-up)."""
+    if d.rated_torque is None or d.max_torque_permille is None or d.gear_ratio is None:
+        return None
+    unit = d.rated_torque_unit or PROFILE_RATED_TORQUE_UNIT[d.profile]
+    rated_Nm = d.rated_torque * (1e-3 if unit == "mNm" else 1e-6)
+    return rated_Nm * min(d.max_torque_permille, INTEGER16_MAX) / 1000.0 * d.gear_ratio
+
+
+def check_tensions_against_drives(rig: RigConfig, drives: DrivesConfig, rig_file: str = "rig.toml") -> None:
+    """T_min and T_max of rig.toml within what each drive's torque limit of drives.toml can pull
+    (limit / drum radius): the MPC keeps every tension in [T_min, T_max], so a bound beyond a
+    drive's limit is a command the supervisor would stop the run on. Only what can never work is
+    refused here: a drive whose limit is left to the drive itself is checked after bring-up, and
+    a limit set too low to hold the load at home (1.5x its static torque: the first run of a new
+    rig with low limits, on purpose) is refused before enable by the checks before motion
+    (cspr_hil.executive.premotion, exit 3), which name the per mille to set."""
+    r = np.asarray(rig.motors.drum_radius_m, float)
+    static = static_tensions_N(rig, rig.geometry.home_m)
+    for i, d in enumerate(drives.nodes):
+        limit = drive_torque_limit_Nm(d)
+        if limit is None or STATIC_TORQUE_MARGIN * r[i] * static[i] > limit:
+            continue
+        cap = limit / r[i]
+        unit = d.rated_torque_unit or PROFILE_RATED_TORQUE_UNIT[d.profile]
+        for key, T in (("tension_min_N", rig.cables.tension_min_N), ("tension_max_N", rig.cables.tension_max_N)):
+            if T <= cap * (1 + 1e-9):
+                continue
+            rated_Nm = limit / (min(d.max_torque_permille, INTEGER16_MAX) / 1000.0 * d.gear_ratio)
+            need = math.ceil(T * r[i] / (rated_Nm * d.gear_ratio) * 1000.0)
+            fix = (f"lower tension_max_N to at most {math.floor(cap * 10) / 10:g} N" if key == "tension_max_N" else
+                   f"lower tension_min_N below {cap:.4g} N")
+            raise ConfigError(rig_file, f"cables.{key}", f"{T:g} N is more than drive '{d.name}' (node {d.node_id}) can "
+                              f"pull on cable {i + 1}: its torque limit {limit:.4g} N m at the drum ({drives.file} "
+                              f"{d.where('rated_torque')} = {d.rated_torque} {unit} x {d.where('max_torque_permille')} = "
+                              f"{d.max_torque_permille} per mille x gear {d.gear_ratio:g}) on its {r[i]:g} m drum "
+                              f"gives {cap:.4g} N; {fix}, or raise max_torque_permille to at least {need}"
+                              + (" (6071h commands at most 32767 per mille: a larger rated torque or gear)"
+                                 if need > INTEGER16_MAX else ""))
+
+
+def _check_feedback_timeout(drives: DrivesConfig, bus: BusConfig, bus_file: str) -> None:
+    """The feedback deadline after SYNC must leave time for the SYNC and one feedback frame per
+    drive on the wire at bus.toml's bitrate."""
+    bits = can_frame_bits(0) + len(drives.nodes) * can_frame_bits(8)
+    wire_s = bits / bus.bitrate
+    if drives.feedback_timeout_s < wire_s:
+        raise ConfigError(drives.file, "gateway.feedback_timeout_s", f"{drives.feedback_timeout_s:g} s is shorter than "
+                          f"the SYNC and three feedback frames take on the wire ({bits} bits at {bus.bitrate} bit/s of "
+                          f"{bus_file}: {wire_s * 1e3:.3g} ms): every cycle would miss its feedback")
 
 
 def config_digest(cfg: Config) -> str:

@@ -54,7 +54,7 @@ import numpy as np
 from canopen.nmt import NMT_STATES
 
 from cspr_hil.clock import Clock
-from cspr_hil.config import BusConfig, DrivesConfig
+from cspr_hil.config import BusConfig, DrivesConfig, interpolation_code
 from cspr_hil.errors import DriveError
 
 from . import cia402 as c
@@ -166,13 +166,13 @@ def bus_budget(cfg: DrivesConfig, period_s: float, bitrate: int) -> BusBudget:
 
 
 def interpolation_period(period_s: float) -> tuple[int, int]:
-    """60C2h (value UINT8, power of ten INT8) for a period: 2 ms -> (2, -3), 500 us -> (5, -4)."""
-    for exponent in range(0, -7, -1):
-        value = round(period_s / 10.0 ** exponent)
-        if 1 <= value <= 255 and abs(value * 10.0 ** exponent - period_s) <= 1e-9 * period_s:
-            return value, exponent
-    raise DriveError(f"period {period_s} s cannot be written to 60C2h (value 1..255 x 10^e s): choose a period "
-                     f"that is a whole number of 1 ms, 100 us or 10 us steps")
+    """60C2h (value UINT8, power of ten INT8) for a period: 2 ms -> (2, -3), 500 us -> (5, -4)
+    (:func:`cspr_hil.config.interpolation_code`; the configuration refuses any other period)."""
+    code = interpolation_code(period_s)
+    if code is None:
+        raise DriveError(f"period {period_s} s cannot be written to 60C2h (value 1..255 x 10^e s): choose a period "
+                         f"that is a whole number of 1 ms, 100 us or 10 us steps")
+    return code
 
 
 class Cia402CstNetwork(DriveNetwork):

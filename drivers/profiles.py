@@ -27,7 +27,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from cspr_hil.config import DRIVE_PROFILES
+from cspr_hil.config import DRIVE_PROFILES, PROFILE_RATED_TORQUE_UNIT
 
 from . import cia402 as c
 
@@ -144,6 +144,8 @@ EPOS4 = DriveProfile(
 
 PROFILES: dict[str, DriveProfile] = {p.name: p for p in (CIA402, EPOS4)}
 assert tuple(PROFILES) == DRIVE_PROFILES, "cspr_hil.config.DRIVE_PROFILES must list the shipped profiles"
+assert {p.name: p.rated_torque_unit for p in PROFILES.values()} == PROFILE_RATED_TORQUE_UNIT, \
+    "cspr_hil.config.PROFILE_RATED_TORQUE_UNIT must say each profile's unit of 6076h"
 
 
 def profile(name: str) -> DriveProfile:

@@ -41,6 +41,7 @@ ABORT_VALUE_RANGE = 0x06090030
 ABORT_VALUE_HIGH = 0x06090031
 ABORT_VALUE_LOW = 0x06090032
 ABORT_DEVICE_STATE = 0x08000022        # not possible in the present device state
+ABORT_GENERAL = 0x08000000             # general error
 
 # CiA 301 data types: canopen's codecs for the numbers (BOOLEAN stored as UNSIGNED8 so values
 # stay 0/1 integers: canopen's "?" codec would turn them into bools and 0x02 into True); strings
@@ -119,6 +120,36 @@ class ObjectDef:
         if self.codec is None:
             return bytes(data)
         return self.codec.unpack(bytes(data))[0]
+
+
+TYPE_NAMES = {datatypes.BOOLEAN: "BOOLEAN", datatypes.INTEGER8: "INTEGER8", datatypes.INTEGER16: "INTEGER16",
+              datatypes.INTEGER32: "INTEGER32", datatypes.UNSIGNED8: "UNSIGNED8", datatypes.UNSIGNED16: "UNSIGNED16",
+              datatypes.UNSIGNED32: "UNSIGNED32", datatypes.REAL32: "REAL32", datatypes.REAL64: "REAL64",
+              datatypes.INTEGER64: "INTEGER64", datatypes.UNSIGNED64: "UNSIGNED64",
+              datatypes.VISIBLE_STRING: "VISIBLE_STRING", datatypes.OCTET_STRING: "OCTET_STRING",
+              datatypes.UNICODE_STRING: "UNICODE_STRING", datatypes.DOMAIN: "DOMAIN"}
+
+
+def type_name(data_type: int) -> str:
+    return TYPE_NAMES.get(data_type, f"data type 0x{data_type:04X}")
+
+
+def value_fits(d: "ObjectDef", value) -> str | None:
+    """Why ``value`` cannot be held by the object ``d`` (its CiA 301 data type), or None."""
+    if d.is_bytes:
+        return None if isinstance(value, (bytes, str)) else f"{d.name} is a {type_name(d.data_type)}, not a number"
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return f"{value!r} is not a number"
+    if d.data_type in datatypes.FLOAT_TYPES:
+        return None if math.isfinite(value) else f"{value!r} is not finite"
+    if not isinstance(value, int):
+        return f"{value!r} is not an integer ({type_name(d.data_type)})"
+    lo, hi = _type_range(d.data_type, d.size)
+    if d.data_type == datatypes.BOOLEAN:
+        lo, hi = 0, 1
+    if not lo <= value <= hi:
+        return f"{value} does not fit {type_name(d.data_type)} ({lo}..{hi})"
+    return None
 
 
 def _type_range(data_type: int, size: int) -> tuple[int, int]:
@@ -309,7 +340,10 @@ class DriveDictionary:
                 struct.pack_into("<BHBI", resp, 0, 0x60, index, subindex, 0)
             elif ccs == 2:  # initiate upload
                 d = self.lookup(index, subindex)
-                raw = d.encode(self.read(index, subindex))
+                try:
+                    raw = d.encode(self.read(index, subindex))
+                except (struct.error, TypeError, ValueError):
+                    raise SdoAbort(ABORT_GENERAL) from None     # a value its type cannot hold: never crash the server
                 if len(raw) <= 4 and (raw or not d.is_bytes):
                     struct.pack_into("<BHBI", resp, 0, 0x43 | ((4 - len(raw)) << 2), index, subindex, 0)
                     resp[4:4 + len(raw)] = raw

@@ -51,13 +51,13 @@ import can
 import numpy as np
 
 from cspr_hil.clock import Clock, MonotonicClock
-from cspr_hil.config import BusConfig, Config
+from cspr_hil.config import BusConfig, Config, parse_object_key
 from cspr_hil.drivers.bus import open_bus
 from cspr_hil.errors import ConfigError, CsprError, DriveError
 from cspr_hil.drivers import cia402
 from cspr_hil.drivers.profiles import profile as profile_named
 
-from .dictionary import DriveDictionary, load_definitions
+from .dictionary import DriveDictionary, load_definitions, value_fits
 from .drive import Drive, NmtState
 from .faults import FaultHooks, FrameRule
 from .plant import Plant
@@ -206,15 +206,7 @@ class DriveEmulator:
         for i, ds in enumerate(dc.nodes):
             node, eds = ds.node_id, self.eds_paths[i]
             defs, indices = load_definitions(eds, node)
-            factory = {}
-            emu_params = config.emulator.drive(ds.name).parameter_values()
-            for source, values in ((f"drives.{ds.name}.parameters", emu_params),
-                                   (f"parameters[{node}]", parameters.get(node, {}))):
-                for key, value in values.items():
-                    if tuple(key) not in defs:
-                        raise ConfigError("emulator.toml" if source.startswith("drives.") else "DriveEmulator", source,
-                                          f"object {key[0]:04X}h sub {key[1]} is not in {eds.name} (drive {ds.name!r})")
-                    factory[tuple(key)] = value
+            factory = factory_values(config, ds, defs, eds, parameters.get(node, {}))
             hw = config.emulator.drive(ds.name)
             d = Drive(node, i, DriveDictionary(defs, indices), factory=factory,
                       encoder_offset_counts=encoder_offset_counts[i], brakes=config.emulator.brakes,
@@ -676,6 +668,39 @@ class DriveEmulator:
         st._cycle_bits += bits
 
 
+def factory_values(config: Config, ds, defs: dict, eds: Path, extra: Mapping | None = None) -> dict:
+    """What the emulated drive ``ds`` holds differently from its EDS/DCF: emulator.toml's
+    ``[drives.<name>] parameters`` then ``extra``; each object must be in the file and each value
+    fit the object's data type (a ConfigError naming emulator.toml and the key)."""
+    file = str(config.directory / "emulator.toml") if getattr(config, "directory", None) else "emulator.toml"
+    raw = config.emulator.drive(ds.name).parameters
+    factory = {}
+    for source, values in ((f"drives.{ds.name}.parameters", {parse_object_key(k): (k, v) for k, v in raw.items()}),
+                           ("parameters", {tuple(k): (f"{k[0]:04X}:{k[1]:02X}", v) for k, v in (extra or {}).items()})):
+        for key, (text, value) in values.items():
+            where = file if source.startswith("drives.") else "DriveEmulator"
+            if key not in defs:
+                raise ConfigError(where, f"{source}.{text}", f"object {key[0]:04X}h sub {key[1]} is not in {eds.name} "
+                                  f"(drive {ds.name!r})")
+            why = value_fits(defs[key], value)
+            if why is not None:
+                raise ConfigError(where, f"{source}.{text}", f"drive {ds.name!r}: {key[0]:04X}h:{key[1]:02X} "
+                                  f"({defs[key].name}): {why}")
+            factory[key] = value
+    return factory
+
+
+def check_emulated_drives(config: Config) -> None:
+    """Everything the emulator reads from the configuration, checked before a bus is opened:
+    each drive's EDS/DCF and emulator.toml's parameters against it."""
+    for ds in config.drives.nodes:
+        eds = Path(ds.eds)
+        if not eds.is_file():
+            raise ConfigError(config.drives.file, ds.where("eds"), f"drive {ds.name!r}: EDS/DCF {eds} not found")
+        defs, _ = load_definitions(eds, ds.node_id)
+        factory_values(config, ds, defs, eds)
+
+
 # ===== process entry point (cspr-hil emulate) ====================================================
 def run_emulator_process(config: Config, interface: str | None = None, channel: str | None = None, *,
                          bus: BusConfig | None = None, timing: str | None = None, period_s: float = 0.002,
@@ -692,6 +717,9 @@ def run_emulator_process(config: Config, interface: str | None = None, channel: 
                if v is not None}
     bus_cfg = dataclasses.replace(bus_cfg, emulate=False, **changes)
     interface, channel, bitrate = bus_cfg.interface, bus_cfg.channel, bus_cfg.bitrate
+    check_emulated_drives(config)                 # before the bus: a refusal sends nothing
+    if not 0 < period_s <= 0.1:
+        raise ConfigError("--rate", "rate", f"the period 1 / rate = {period_s:g} s is no control period (0 < Ts <= 0.1 s)")
     try:
         bus = open_bus(bus_cfg, **kw)
     except DriveError as e:

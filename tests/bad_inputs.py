@@ -222,7 +222,7 @@ CASES: list[Case] = [
     Case("replay-malformed-candump", "a candump line with a bad identifier",
          replay_log(GOOD_LOG + "(0.003000) can0 6Z1#00 T\n", scenario=True), 1, ("run.log", "line 4")),
     Case("replay-sidecar-frames-not-a-number", "sidecar frames = 'many'",
-         replay_sidecar_digest({"frames": "many"}), 1, ("run.log.json", "frames")),
+         replay_sidecar_digest({"frames": "many"}), 2, ("run.log.json", "frames")),
     Case("eds-binary", "the drive's EDS is binary", write("cspr_drive.eds", BINARY), 2, ("cspr_drive.eds",)),
     Case("eds-bad-datatype", "DataType = 0xZZ", eds_edit(lambda t: _section_value(t, "6077", "DataType", "0xZZ")),
          2, ("cspr_drive.eds", "6077", "DataType")),
@@ -320,8 +320,10 @@ CASES: list[Case] = [
     Case("bus-channel-empty", "channel = ''", lambda cfg, tmp: _bus_channel(cfg, ""), 2, ("bus.toml", "channel")),
     Case("bus-options-channel", "[options] channel = ...", edit(BUS, "[options]", "[options]\nchannel = 'x'"),
          2, ("bus.toml", "options.channel")),
-    Case("bus-low-bitrate-for-500hz", "bitrate = 250000: the PDO layout at 500 Hz needs more",
-         edit(BUS, "bitrate = 1000000", "bitrate = 250000"), 2, ("drives.toml", "velocity_source")),
+    Case("bus-bitrate-250k-feedback", "bitrate = 250000: the feedback of a cycle takes longer than its 1.5 ms timeout",
+         edit(BUS, "bitrate = 1000000", "bitrate = 250000"), 2, ("drives.toml", "gateway.feedback_timeout_s", "bus.toml")),
+    Case("bus-bitrate-500k-for-500hz", "bitrate = 500000: the PDO layout at 500 Hz needs 103 % of it",
+         edit(BUS, "bitrate = 1000000", "bitrate = 500000"), 2, ("drives.toml", "gateway.velocity_source")),
 
     # ---- emulator.toml (cspr-hil emulate) --------------------------------------------------
     Case("emulator-6076-negative", "parameters 6076:00 = -5 (UNSIGNED32)",
@@ -377,10 +379,10 @@ CASES: list[Case] = [
     # ---- replay: the CAN log and its sidecar -------------------------------------------------
     Case("replay-missing", "no such log", command("replay", "/nonexistent/run.log"), 1, ("run.log",)),
     Case("replay-asc-garbage", "an .asc log of garbage", replay_log(BINARY, name="run.asc", scenario=True), 1, ("run.asc",)),
-    Case("replay-sidecar-not-json", "sidecar is not JSON", replay_log(GOOD_LOG, side="{not json"), 1, ("run.log.json",)),
-    Case("replay-sidecar-list", "sidecar is a JSON list", replay_log(GOOD_LOG, side="[1, 2]"), 1, ("run.log.json",)),
+    Case("replay-sidecar-not-json", "sidecar is not JSON", replay_log(GOOD_LOG, side="{not json"), 2, ("run.log.json", "line 1, column 2")),
+    Case("replay-sidecar-list", "sidecar is a JSON list", replay_log(GOOD_LOG, side="[1, 2]"), 2, ("run.log.json",)),
     Case("replay-sidecar-scenario-not-table", "sidecar scenario_config = 7",
-         replay_sidecar_digest({"scenario_config": 7, "controller_config": {}}), 1, ("run.log.json", "scenario_config")),
+         replay_sidecar_digest({"scenario_config": 7, "controller_config": {}}), 2, ("run.log.json", "scenario_config")),
     Case("replay-sidecar-bad-scenario", "sidecar scenario_config with an unknown kind",
          replay_sidecar_digest({"scenario_config": {"kind": "spiral"}, "controller_config": {}}), 2,
          ("run.log.json", "scenario_config.kind")),
@@ -512,6 +514,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="the bad-input table (issue 14) as markdown")
     ap.add_argument("--only", default=None, help="comma-separated case ids")
     ap.add_argument("--workers", type=int, default=3)
+    ap.add_argument("--times", action="store_true", help="the slowest cases' durations (stderr)")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the case directories here")
     args = ap.parse_args(argv)
     cases = [c for c in CASES if args.only is None or c.id in args.only.split(",")]
@@ -521,6 +524,9 @@ def main(argv=None) -> int:
         results = run_cases(cases, work, workers=args.workers)
     print(markdown(results))
     bad = [(r.case.id, problems(r)) for r in results if problems(r)]
+    if args.times:
+        for r in sorted(results, key=lambda r: -r.seconds)[:15]:
+            print(f"{r.seconds:6.1f} s  {r.case.id}", file=sys.stderr)
     for cid, p in bad:
         print(f"FAIL {cid}: {'; '.join(p)}", file=sys.stderr)
     print(f"{len(results) - len(bad)} passed, {len(bad)} failed", file=sys.stderr)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from cspr_hil.errors import TrajectoryError
+from cspr_hil.errors import ConfigError, TrajectoryError
 from cspr_hil.control.references import (CirclePath, CircleReference, CsvReference, FunctionReference, PolylinePath, SegmentPath, build_reference, quintic)
 
 
@@ -69,7 +69,7 @@ def test_function_and_csv_references(tmp_path):
     np.testing.assert_allclose(v[0], [0.1 * np.cos(1), 0, 0.05], atol=1e-4)
     bad = tmp_path / "bad.csv"
     bad.write_text("t,x,y,z\n0,0,0,0\n1,0,0,x\n")
-    with pytest.raises(TrajectoryError, match="bad.csv:3"):
+    with pytest.raises(ConfigError, match="bad.csv: line 3, column 4: 'x' is not a number"):
         CsvReference(bad)
 
 

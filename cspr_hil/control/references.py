@@ -7,15 +7,17 @@ segments of a finely sampled polyline.
 """
 from __future__ import annotations
 
-import csv
+import math
+import re
 from abc import ABC, abstractmethod
+from array import array
 from pathlib import Path as FsPath
 from typing import Callable
 
 import numpy as np
 
-from cspr_hil.config import ScenarioConfig
-from cspr_hil.errors import TrajectoryError
+from cspr_hil.config import MAX_EXTENT_M, ScenarioConfig
+from cspr_hil.errors import ConfigError, TrajectoryError
 
 
 # ---------------------------------------------------------------------------------------------
@@ -161,6 +163,83 @@ def merge_close_vertices(v: np.ndarray, tol_m: float) -> np.ndarray:
             keep.append(i)
             last = v[i]
     return np.asarray(keep)
+
+
+# ---------------------------------------------------------------------------------------------
+# reference CSV
+# ---------------------------------------------------------------------------------------------
+CSV_COLUMNS = ("t", "x", "y", "z")
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_ ()\[\]/.-]*$")
+
+
+def read_reference_csv(file: str | FsPath) -> np.ndarray:
+    """The rows t, x, y, z (s, m) of a reference CSV as an (n, 4) array, read one line at a
+    time (memory: the array and one line). Comma-separated numbers; blank lines and lines
+    starting with '#' are skipped; the first row may name the four columns (every field a name,
+    e.g. ``t,x,y,z``). Refused (ConfigError naming the file, the line and the column): a byte
+    that is not text, a row without exactly 4 values, a value that is not a finite number,
+    a time not after the previous row's, a position beyond any rig (more than
+    :data:`~cspr_hil.config.MAX_EXTENT_M` from the origin: metres, not millimetres), fewer than
+    4 rows."""
+    file = FsPath(file)
+    where = str(file)
+    values = array("d")
+    rows = 0
+    last_t = -math.inf
+    header_allowed = True
+    try:
+        fh = open(file, "rb")
+    except OSError as e:
+        raise ConfigError(where, "", f"cannot read the reference CSV: {e}") from None
+    with fh:
+        for lineno, raw in enumerate(fh, 1):
+            try:
+                line = raw.decode("utf-8")
+            except UnicodeDecodeError as e:
+                raise ConfigError(where, f"line {lineno}, column {e.start + 1}", f"byte 0x{raw[e.start]:02X} is not text: "
+                                  f"a reference CSV holds lines of t,x,y,z numbers") from None
+            if "\0" in line:
+                raise ConfigError(where, f"line {lineno}, column {line.index(chr(0)) + 1}", "a NUL byte: this is not a "
+                                  "text file; a reference CSV holds lines of t,x,y,z numbers")
+            text = line.strip()
+            if not text or text.startswith("#"):
+                continue
+            fields = [f.strip().strip('"').strip() for f in text.split(",")]
+            if header_allowed:
+                header_allowed = False
+                if all(_NAME.match(f) for f in fields):
+                    if len(fields) != 4:
+                        raise ConfigError(where, f"line {lineno}", f"the header names {len(fields)} columns "
+                                          f"({','.join(fields)}); a reference CSV has 4: t,x,y,z (s, m)")
+                    continue
+            if len(fields) != 4:
+                raise ConfigError(where, f"line {lineno}", f"{len(fields)} value{'s' if len(fields) != 1 else ''} "
+                                  f"({text[:60]!r}); each row holds 4, separated by commas: t,x,y,z (s, m)")
+            row = []
+            for col, f in enumerate(fields, 1):
+                try:
+                    v = float(f)
+                except ValueError:
+                    raise ConfigError(where, f"line {lineno}, column {col}", f"{f[:40]!r} is not a number (column "
+                                      f"{CSV_COLUMNS[col - 1]} of t,x,y,z)") from None
+                if not math.isfinite(v):
+                    raise ConfigError(where, f"line {lineno}, column {col}", f"{f!r} is not a finite number (column "
+                                      f"{CSV_COLUMNS[col - 1]})")
+                if col > 1 and abs(v) > MAX_EXTENT_M:
+                    raise ConfigError(where, f"line {lineno}, column {col}", f"{v:g} m is no position of this rig (more "
+                                      f"than {MAX_EXTENT_M:g} m from its origin): positions are in metres (a path in "
+                                      f"millimetres? divide by 1000)")
+                row.append(v)
+            if row[0] <= last_t:
+                raise ConfigError(where, f"line {lineno}, column 1", f"t = {row[0]:g} s is not after the previous row's "
+                                  f"{last_t:g} s: times must increase strictly")
+            last_t = row[0]
+            values.extend(row)
+            rows += 1
+    if rows < 4:
+        raise ConfigError(where, "", f"{rows} row{'s' if rows != 1 else ''} of t,x,y,z; a reference CSV needs at least 4 "
+                          f"rows (a cubic spline through them)")
+    return np.frombuffer(values, dtype=float).reshape(rows, 4)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -340,37 +419,23 @@ class FunctionReference(Reference):
 
 class CsvReference(Reference):
     """Timed points (columns t, x, y, z; header optional) through a C2 cubic spline; velocity
-    and acceleration are the spline's derivatives; the path is the densely sampled spline."""
+    and acceleration are the spline's derivatives; the path is the densely sampled spline.
+    The file is read by :func:`read_reference_csv` (a bad file is a ConfigError naming the
+    file, the line and the column)."""
 
     def __init__(self, file: str | FsPath, name: str | None = None, path_samples: int = 20001):
         from scipy.interpolate import CubicSpline  # noqa: PLC0415
 
         file = FsPath(file)
-        rows = []
-        try:
-            with open(file, newline="") as fh:
-                for lineno, row in enumerate(csv.reader(fh), 1):
-                    if not row or row[0].strip().startswith("#"):
-                        continue
-                    try:
-                        rows.append([float(x) for x in row[:4]])
-                    except ValueError:
-                        if rows or lineno > 1:
-                            raise TrajectoryError(f"{file}:{lineno}: not a number in {row!r}; expected t,x,y,z") from None
-        except OSError as e:
-            raise TrajectoryError(f"{file}: cannot read reference CSV: {e}") from None
-        a = np.asarray(rows, float)
-        if a.ndim != 2 or a.shape[0] < 4 or a.shape[1] != 4:
-            raise TrajectoryError(f"{file}: need at least 4 rows of t,x,y,z")
-        if not np.all(np.isfinite(a)):
-            raise TrajectoryError(f"{file}: non-finite value")
-        if np.any(np.diff(a[:, 0]) <= 0):
-            k = int(np.argmax(np.diff(a[:, 0]) <= 0)) + 2
-            raise TrajectoryError(f"{file}: times must increase strictly (row {k})")
+        a = read_reference_csv(file)
         self.t0 = a[0, 0]
         self.duration_s = float(a[-1, 0] - a[0, 0])
         self.name = name or file.stem
-        self._sp = CubicSpline(a[:, 0] - self.t0, a[:, 1:], bc_type="clamped")
+        t = a[:, 0] - self.t0
+        xyz = a[:, 1:]
+        del a
+        self._sp = CubicSpline(t, xyz, bc_type="clamped")
+        del t, xyz
         self.path = PolylinePath(self._sp(np.linspace(0, self.duration_s, path_samples)))
 
     def sample(self, t):

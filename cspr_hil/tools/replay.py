@@ -27,7 +27,7 @@ from cspr_hil.clock import SimulatedClock
 from cspr_hil.drivers import cia402 as c
 from cspr_hil.drivers.bus import LockstepBus, sidecar_path
 from cspr_hil.drivers.canopen_cst import Cia402CstNetwork
-from cspr_hil.errors import CsprError
+from cspr_hil.errors import ConfigError, CsprError
 from cspr_hil.executive.gateway import Gateway, plan_run
 
 
@@ -107,28 +107,68 @@ class ReplayBus(can.BusABC):
 
 def read_log(path: str | Path) -> list[can.Message]:
     """Every frame of a CAN log python-can reads; a missing or malformed file is a CsprError
-    naming the file (and the line where python-can says)."""
+    naming the file and the frame python-can stopped at (and its line, for the text formats
+    whose every line is a frame: candump .log, python-can .csv)."""
     path = Path(path)
     if not path.is_file():
         raise CsprError(f"{path}: no such CAN log (record one with cspr-hil run --can-log FILE)")
+    frames: list[can.Message] = []
     try:
-        return [m for m in can.LogReader(str(path)) if not m.is_error_frame]
+        for m in can.LogReader(str(path)):
+            if not m.is_error_frame:
+                frames.append(m)
     except Exception as e:  # noqa: BLE001 - python-can's readers raise ValueError, IndexError, struct.error ...
-        raise CsprError(f"{path}: not a CAN log python-can can read ({type(e).__name__}: {e}); "
+        where = _log_position(path, len(frames))
+        raise CsprError(f"{path}: {where}: not a CAN log python-can can read ({type(e).__name__}: {e}); "
                         f"record one with cspr-hil run --can-log FILE") from None
+    return frames
+
+
+def _log_position(path: Path, good: int) -> str:
+    """Where a reader stopped after ``good`` frames: the line of the next frame for the text
+    formats with one frame per line (candump .log: every non-empty line; python-can .csv: after
+    its header), else the frame's number."""
+    suffix = path.suffix.lower()
+    if suffix in (".log", ".csv"):
+        try:
+            with open(path, "rb") as fh:
+                n = -1 if suffix == ".csv" else 0          # the .csv header line holds no frame
+                for lineno, raw in enumerate(fh, 1):
+                    if raw.strip():
+                        n += 1
+                        if n == good + 1:
+                            return f"line {lineno}"
+        except OSError:
+            pass
+    return f"frame {good + 1}"
 
 
 def read_sidecar(path: str | Path) -> dict | None:
-    """The log's metadata (``FILE.json``), or None if it has none."""
+    """The log's metadata (``FILE.json``), or None if it has none. A sidecar that is not JSON
+    (line and column named), not a cspr-hil sidecar, or holds a field of the wrong type is a
+    ConfigError naming it and the field."""
     side = sidecar_path(path)
     if not side.is_file():
         return None
     try:
-        meta = json.loads(side.read_text())
-    except (OSError, ValueError) as e:
-        raise CsprError(f"{side}: the CAN log's sidecar is not valid JSON ({e})") from None
+        text = side.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(str(side), "", f"the CAN log's sidecar is unreadable: {e}") from None
+    try:
+        meta = json.loads(text)
+    except ValueError as e:
+        where = f"line {e.lineno}, column {e.colno}" if isinstance(e, json.JSONDecodeError) else ""
+        raise ConfigError(str(side), where, f"the CAN log's sidecar is not valid JSON ({getattr(e, 'msg', e)})") from None
     if not isinstance(meta, dict) or not str(meta.get("format", "")).startswith("cspr-hil CAN log sidecar"):
-        raise CsprError(f"{side}: not a cspr-hil CAN log sidecar")
+        raise ConfigError(str(side), "format", "not a cspr-hil CAN log sidecar (a JSON object whose format is "
+                          "'cspr-hil CAN log sidecar 1', written by cspr-hil run --can-log)")
+    for key, types, what in (("complete", (bool,), "true or false"), ("frames", (int,), "an integer"),
+                             ("config_digest", (str,), "a string"), ("scenario", (str,), "a string"),
+                             ("controller", (str,), "a string"), ("scenario_config", (dict,), "a table"),
+                             ("controller_config", (dict,), "a table")):
+        v = meta.get(key)
+        if v is not None and (not isinstance(v, types) or isinstance(v, bool) and bool not in types):
+            raise ConfigError(str(side), key, f"must be {what}, got {v!r}")
     return meta
 
 
@@ -163,11 +203,18 @@ def plan_replay(cfg: Config, path: str | Path, frames: list[can.Message], *, sce
         raise CsprError(f"{path}: recorded with another configuration (digest {meta.get('config_digest')}, from "
                         f"{meta.get('config_dir')}); this one ({cfg.directory}) is {digest}: replay it with "
                         f"--config pointing at the configuration it was recorded with")
-    sc = cfg.scenario(scenario) if scenario else build(ScenarioConfig, meta["scenario_config"], str(sidecar_path(path)),
+    sc = cfg.scenario(scenario) if scenario else build(ScenarioConfig, _table(meta, "scenario_config", path), str(sidecar_path(path)),
                                                         "scenario_config")
-    cc = cfg.controller(controller) if controller else build(ControllerConfig, meta["controller_config"],
+    cc = cfg.controller(controller) if controller else build(ControllerConfig, _table(meta, "controller_config", path),
                                                              str(sidecar_path(path)), "controller_config")
     return ReplayPlan(sc, cc, scenario or meta.get("scenario", sc.name), controller or meta.get("controller", ""), meta)
+
+
+def _table(meta: dict, key: str, path) -> dict:
+    if not isinstance(meta.get(key), dict):
+        raise ConfigError(str(sidecar_path(path)), key, "missing (required): the recorded run's "
+                          f"{key.split('_')[0]} in full (pass --{key.split('_')[0]} to replay without it)")
+    return meta[key]
 
 
 @dataclass
