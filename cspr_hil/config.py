@@ -810,6 +810,10 @@ class Config:
         raise ConfigError(name_or_file, "", f"not a scenario name ({', '.join(sorted(self.scenarios))}) nor an existing .toml/.csv file")
 
 
+def _point(p) -> str:
+    return "(" + ", ".join(f"{float(x):.4g}" for x in p) + ")"
+
+
 def check_scenario_fits(sc: ScenarioConfig, rig: RigConfig, file: str) -> None:
     """The scenario's extent (its start, the end of a line or step, a circle's or lemniscate's
     width, a Lissajous path's amplitudes) inside the workspace box: refused naming the key
@@ -818,11 +822,11 @@ def check_scenario_fits(sc: ScenarioConfig, rig: RigConfig, file: str) -> None:
     start = np.asarray(rig.geometry.home_m if sc.start_m is None else sc.start_m, float)
     box = f"the workspace box {ws.min_m}..{ws.max_m} of rig.toml"
     if not ws.contains(start):
-        raise ConfigError(file, "start_m", f"the start {tuple(np.round(start, 4))} m is outside {box}")
+        raise ConfigError(file, "start_m", f"the start {_point(start)} m is outside {box}")
     if sc.kind in ("step", "line"):
         end = start + np.asarray(sc.offset_m, float)
         if not ws.contains(end):
-            raise ConfigError(file, "offset_m", f"the {sc.kind} ends at {tuple(np.round(end, 4))} m (start + offset_m), "
+            raise ConfigError(file, "offset_m", f"the {sc.kind} ends at {_point(end)} m (start + offset_m), "
                               f"outside {box}")
         return
     if sc.kind == "circle":
@@ -835,8 +839,8 @@ def check_scenario_fits(sc: ScenarioConfig, rig: RigConfig, file: str) -> None:
         return
     for corner in (start - reach, start + reach):
         if not ws.contains(corner):
-            raise ConfigError(file, key, f"the {sc.kind} about {tuple(np.round(start, 4))} m reaches "
-                              f"{tuple(np.round(corner, 4))} m ({key} = {getattr(sc, key)}), outside {box}: lengths "
+            raise ConfigError(file, key, f"the {sc.kind} about {_point(start)} m reaches "
+                              f"{_point(corner)} m ({key} = {getattr(sc, key)}), outside {box}: lengths "
                               f"are in metres")
 
 

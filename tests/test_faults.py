@@ -12,6 +12,7 @@ import pytest
 from cspr_hil.executive.session import run_session
 from cspr_hil.executive.supervisor import Supervisor
 from cspr_hil.drivers.cia402 import State
+from cspr_hil.runlog import Phase
 
 INJECT_SYNC = 700   # ~1.35 s into the line scenario (moving since 1 s)
 
@@ -35,8 +36,12 @@ def assert_safe(out, cfg):
 
 
 def stop_cycle(out):
-    """Log index of the cycle where the stop was decided (first 'stop:' event)."""
-    return out.result.metrics["cycles"] - out.result.metrics.get("scenario_cycles", 0)
+    """Log index of the cycle where the stop was decided: the cycle before the first one the
+    log marks STOPPING (the deciding cycle itself is logged as a hold)."""
+    log = out.result.log
+    stopping = np.flatnonzero(log.phase[:log.count] == Phase.STOPPING)
+    assert stopping.size, "the run never stopped"
+    return int(stopping[0]) - 1
 
 
 @pytest.fixture(scope="module")
@@ -94,10 +99,11 @@ def test_drive_fault_stops_within_one_cycle(cfg, emcy):
         assert "0x2310" in r and "over-current" in r
     else:
         assert "fault" in r.lower()
-    # the stop is decided in the cycle of the SYNC that carried the fault (SYNC n = cycle n - 1)
+    # the stop is decided in the cycle of the SYNC that carried the fault (SYNC n = cycle n - 1),
+    # not one later
     stop_events = [e for e in out.result.events if e[2].startswith("stop:")]
-    assert stop_events
-    k_stop = out.result.log.count - 1
+    assert len(stop_events) == 1
+    assert stop_cycle(out) == INJECT_SYNC - 1
     assert_safe(out, cfg)
 
 
@@ -114,15 +120,16 @@ def test_fault_decided_in_the_cycle_it_arrives(cfg):
             return r
         gw.supervisor.check_faults = spy
     run(cfg, inject=lambda emu: emu.faults.fault(1, 0x3210, emcy=True, at_sync=INJECT_SYNC), configure=configure)
-    # the fault is raised just before SYNC #INJECT_SYNC, i.e. gateway cycle INJECT_SYNC - 1
-    assert seen["k"] - (INJECT_SYNC - 1) in (0, 1)
+    # the fault is raised just before SYNC #INJECT_SYNC, i.e. gateway cycle INJECT_SYNC - 1: the
+    # supervisor sees it in that very cycle
+    assert seen["k"] == INJECT_SYNC - 1
 
 
 def test_heartbeat_loss_stops(cfg):
     out = run(cfg, inject=lambda emu: emu.faults.stop_heartbeat(2, at_sync=INJECT_SYNC))
     r = out.result.metrics["stop_reason"]
     assert "node 2: no heartbeat" in r
-    assert_safe(out, cfg) if out.emulator_final["brakes"].all() else None
+    assert_safe(out, cfg)                      # whatever the brakes were: they must be engaged now
 
 
 def test_drive_leaving_operation_enabled_stops(cfg):
@@ -165,10 +172,12 @@ class FailingBus(can.BusABC):
 def test_bus_send_failure_stops_without_escaping(cfg, exc):
     def wrap(bus):
         return FailingBus(bus, after=3000, exc=exc)
-    out = run(cfg, wrap_bus=wrap)
+    out = run(cfg, wrap_bus=wrap)                    # returns: the error did not escape the run
     r = out.result.metrics["stop_reason"]
-    assert "send" in r.lower() or "bus" in r.lower()
-    assert out.result.log.count > 100
+    # the reason is the send failure itself, in the interface's own words, counted
+    assert "sending 0x" in r and "failed" in r and str(exc) in r, r
+    assert out.result.metrics["drive_counters"]["send_errors"] >= 1
+    assert stop_cycle(out) > 100 and out.result.log.count > 100
     # the gateway could not command the stop; the drives' own watchdog takes over
     assert any("take over" in e[2] or "disabled" in e[2] for e in out.result.events)
 

@@ -101,8 +101,9 @@ def test_sim_cli_refuses_a_path_outside_the_box_like_run(tmp_path):
         r = subprocess.run(CLI + [cmd, "--scenario", str(sc), "--json", "--out", str(tmp_path / "out")] if cmd == "sim"
                            else CLI + [cmd, "--scenario", str(sc), "--lockstep", "--json"],
                            capture_output=True, text=True, timeout=120)
-        assert r.returncode == 1, (cmd, r.stderr[-500:])
-        assert "leaves the workspace box" in r.stderr and "t = " in r.stderr, cmd
+        # the line's end is outside the box: refused as a configuration error naming the file and the key
+        assert r.returncode == 2, (cmd, r.stderr[-500:])
+        assert "far.toml: offset_m" in r.stderr and "outside the workspace box" in r.stderr, cmd
 
 
 def test_sim_cli_reports_the_warnings(tmp_path):
