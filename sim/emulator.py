@@ -58,7 +58,7 @@ from cspr_hil.drivers import cia402
 from cspr_hil.drivers.profiles import profile as profile_named
 
 from .dictionary import DriveDictionary, load_definitions, value_fits
-from .drive import Drive, NmtState
+from .drive import K_DIGITAL_OUTPUTS_1, Drive, NmtState
 from .faults import FaultHooks, FrameRule
 from .plant import Plant
 from .wire import WireModel, frame_bits
@@ -333,6 +333,9 @@ class DriveEmulator:
                 "tension_N": p.tension_N.copy(),
                 "torque_Nm": self._torque.copy(),
                 "brakes": self._brakes.copy(),
+                # the gateway's brake command as each drive holds it (60FEh:01 bit 0), apart from the
+                # brake a drive engages by itself outside Operation Enabled
+                "brake_commanded": np.array([bool(d.od[K_DIGITAL_OUTPUTS_1] & cia402.DO_SET_BRAKE) for d in self.drives]),
                 "states": {d.node_id: d.state for d in self.drives},
                 "nmt": {d.node_id: d.nmt for d in self.drives},
             }

@@ -236,6 +236,6 @@ MUTATIONS = {
 
 
 def pytest_configure(config):
-    name = os.environ.get("CSPR_MUTATION")
+    name = os.environ.get("CSPR_MUTATION", "")
     if name:
         MUTATIONS[name]()

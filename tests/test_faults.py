@@ -26,6 +26,8 @@ def assert_safe(out, cfg):
     """The stop sequence ran: brakes engaged, no drive enabled, the log holds every cycle."""
     fin = out.emulator_final
     assert fin["brakes"].all(), "brakes must be engaged after a stop"
+    # by the gateway's command (60FEh:01 bit 0), not only by each drive braking itself once disabled
+    assert fin["brake_commanded"].all(), "the stop must command the brakes"
     assert all(s is not State.OPERATION_ENABLED for s in fin["states"].values())
     log = out.result.log
     assert log.count == out.result.metrics["cycles"] > 0
@@ -77,6 +79,8 @@ def test_burst_of_lost_feedback_stops(cfg):
     assert "node 2: no feedback" in m["stop_reason"] and "3 consecutive" in m["stop_reason"]
     ev = [e for e in out.result.events if e[2].startswith("stop:")]
     assert len(ev) == 1
+    # frames dropped from SYNC INJECT_SYNC on (cycles INJECT_SYNC - 1, +0, +1): stopped in the third
+    assert stop_cycle(out) == INJECT_SYNC + 1
     assert_safe(out, cfg)
 
 
@@ -136,7 +140,7 @@ def test_drive_leaving_operation_enabled_stops(cfg):
     out = run(cfg, inject=lambda emu: emu.faults.quick_stop(1, at_sync=INJECT_SYNC))
     r = out.result.metrics["stop_reason"]
     assert "node 1" in r and ("left" in r.lower() or "quick stop" in r.lower())
-    assert out.emulator_final["brakes"].all()
+    assert out.emulator_final["brakes"].all() and out.emulator_final["brake_commanded"].all()
 
 
 @pytest.mark.parametrize("code,text", [(0x8120, "error passive"), (0x8140, "bus off")])
@@ -192,7 +196,7 @@ def test_slack_cable_stops(cfg):
         emu.submit(INJECT_SYNC + 100, lambda e, t: e.plant.set_external_force([0.0, 0.0, 0.0]))
     out = run(cfg, inject=inject)
     assert "slack" in out.result.metrics["stop_reason"]
-    assert out.emulator_final["brakes"].all()
+    assert out.emulator_final["brakes"].all() and out.emulator_final["brake_commanded"].all()
     log = out.result.log
     assert np.linalg.norm(out.emulator_final["position_m"] - log.position_m[log.count - 1]) < 5e-3
     assert np.all(out.emulator_final["tension_N"] > 0)             # hanging on its cables again
@@ -226,7 +230,9 @@ def test_persistent_garbage_stops(cfg, what):
         inject = lambda emu: emu.faults.encoder_jump(2, 5_000_000, cycles=None, at_sync=INJECT_SYNC)  # noqa: E731
     out = run(cfg, inject=inject)
     m = out.result.metrics
-    assert "node 2" in m["stop_reason"]
+    # the reaction: the burst limit on lost feedback (3 cycles), not the slower garbage count
+    assert "node 2: no feedback" in m["stop_reason"] and "3 consecutive" in m["stop_reason"], m["stop_reason"]
+    assert stop_cycle(out) == INJECT_SYNC + 1                   # the third cycle without it
     assert m["drive_counters"]["bad_frames" if what == "wrong-dlc" else "bad_values"] >= 3
     assert_safe(out, cfg)
 
