@@ -118,6 +118,7 @@ def test_reference_out_of_box_refused_before_any_bus(tmp_path):
     sc.write_text('kind = "line"\noffset_m = [0.0, 0.0, -0.8]\nmove_s = 2.0\ndwell_before_s = 0.5\n')
     r = subprocess.run(CLI + ["run", "--scenario", str(sc), "--interface", "socketcan", "--channel", "vcan0"],
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 1
-    assert re.search(r"leaves the workspace box .* at t = \d+\.\d+ s, point \[", r.stderr)
+    # the line's end is outside the box: a configuration error naming the scenario file and the key
+    assert r.returncode == 2, r.stderr[-500:]
+    assert "far.toml: offset_m" in r.stderr and "outside the workspace box" in r.stderr
     assert "cannot open" not in r.stderr

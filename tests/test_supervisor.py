@@ -78,13 +78,20 @@ def test_reference_leaving_box_refused_naming_time_and_point(cfg):
 def test_singular_reference_refused(cfg, config_copy):
     import re
     from cspr_hil.config import load_config
+    import dataclasses
+    from cspr_hil.errors import ConfigError
     p = config_copy / "rig.toml"
     p.write_text(re.sub(r"max_m = .*", "max_m = [0.8, 0.8, 0.0]", p.read_text()))
-    c2 = load_config(config_copy)
+    with pytest.raises(ConfigError, match="anchor plane") as e:      # such a box is refused at load ...
+        load_config(config_copy)
+    assert e.value.key == "workspace.max_m"
+    # ... and the path check is a second line of defence: a rig whose box reaches the plane anyway
+    rig = dataclasses.replace(cfg.rig)
+    object.__setattr__(rig, "workspace", dataclasses.replace(cfg.rig.workspace, max_m=(0.8, 0.8, 0.0)))
     t = np.linspace(0, 1, 11)
     pos = np.array([[0.0, 0.311, -1.0 + 0.99999 * s] for s in t])   # up into the anchor plane
     with pytest.raises(TrajectoryError, match="singular pose"):
-        check_reference(pos, t, c2.rig)
+        check_reference(pos, t, rig)
 
 
 def test_static_infeasible_circle_accepted_with_warning(cfg):
