@@ -406,6 +406,7 @@ class Result:
     output: str
     frames: int
     seconds: float
+    where: str = ""          # the case's directory (left out of the table's messages)
 
     @property
     def message(self) -> str:
@@ -473,7 +474,7 @@ def run_case(case: Case, workdir: Path, group: str, port: int, env: dict | None 
         frames = drain(bus)
     finally:
         bus.shutdown()
-    return Result(case, code, out, frames, seconds)
+    return Result(case, code, out, frames, seconds, str(d) + "/")
 
 
 def run_cases(cases, workdir: Path, *, workers: int = 3, group: str | None = None, base_port: int | None = None) -> list[Result]:
@@ -503,7 +504,7 @@ def problems(r: Result) -> list[str]:
 def markdown(results: list[Result]) -> str:
     rows = ["| # | id | exit | frames | message |", "| --- | --- | --- | --- | --- |"]
     for i, r in enumerate(results, 1):
-        msg = r.message.replace("|", "\\|")
+        msg = r.message.replace(r.where, "").replace("|", "\\|")
         rows.append(f"| {i} | {r.case.id} | {r.exit} | {r.frames} | {msg} |")
     return "\n".join(rows)
 
