@@ -48,13 +48,16 @@ def test_the_counter_counts_a_good_run(tmp_path):
         assert f"on udp_multicast:{group}" in emu.stderr.readline()
         r = subprocess.run(CLI + ["check", "--config", str(cfg)], cwd=ROOT, capture_output=True, text=True, timeout=180)
         assert r.returncode == 0, r.stderr[-2000:]
+        emu.send_signal(signal.SIGINT)    # the drives' heartbeats would keep the bus busy
+        emu.wait(15)
         gateway = 0
         while (m := bus.recv(0.3)) is not None:
             gateway += sent_by_master(m.arbitration_id, 127)
         assert gateway > 50               # NMT, every bring-up SDO request, heartbeats
     finally:
         bus.shutdown()
-        emu.send_signal(signal.SIGINT)
+        if emu.poll() is None:
+            emu.send_signal(signal.SIGINT)
         try:
             emu.wait(15)
         except subprocess.TimeoutExpired:
