@@ -12,6 +12,7 @@ import pytest
 from cspr_hil.executive.session import run_session
 from cspr_hil.executive.supervisor import Supervisor
 from cspr_hil.drivers.cia402 import State
+from cspr_hil.runlog import Phase
 
 INJECT_SYNC = 700   # ~1.35 s into the line scenario (moving since 1 s)
 
@@ -25,6 +26,8 @@ def assert_safe(out, cfg):
     """The stop sequence ran: brakes engaged, no drive enabled, the log holds every cycle."""
     fin = out.emulator_final
     assert fin["brakes"].all(), "brakes must be engaged after a stop"
+    # by the gateway's command (60FEh:01 bit 0), not only by each drive braking itself once disabled
+    assert fin["brake_commanded"].all(), "the stop must command the brakes"
     assert all(s is not State.OPERATION_ENABLED for s in fin["states"].values())
     log = out.result.log
     assert log.count == out.result.metrics["cycles"] > 0
@@ -35,8 +38,12 @@ def assert_safe(out, cfg):
 
 
 def stop_cycle(out):
-    """Log index of the cycle where the stop was decided (first 'stop:' event)."""
-    return out.result.metrics["cycles"] - out.result.metrics.get("scenario_cycles", 0)
+    """Log index of the cycle where the stop was decided: the cycle before the first one the
+    log marks STOPPING (the deciding cycle itself is logged as a hold)."""
+    log = out.result.log
+    stopping = np.flatnonzero(log.phase[:log.count] == Phase.STOPPING)
+    assert stopping.size, "the run never stopped"
+    return int(stopping[0]) - 1
 
 
 @pytest.fixture(scope="module")
@@ -72,6 +79,8 @@ def test_burst_of_lost_feedback_stops(cfg):
     assert "node 2: no feedback" in m["stop_reason"] and "3 consecutive" in m["stop_reason"]
     ev = [e for e in out.result.events if e[2].startswith("stop:")]
     assert len(ev) == 1
+    # frames dropped from SYNC INJECT_SYNC on (cycles INJECT_SYNC - 1, +0, +1): stopped in the third
+    assert stop_cycle(out) == INJECT_SYNC + 1
     assert_safe(out, cfg)
 
 
@@ -94,10 +103,11 @@ def test_drive_fault_stops_within_one_cycle(cfg, emcy):
         assert "0x2310" in r and "over-current" in r
     else:
         assert "fault" in r.lower()
-    # the stop is decided in the cycle of the SYNC that carried the fault (SYNC n = cycle n - 1)
+    # the stop is decided in the cycle of the SYNC that carried the fault (SYNC n = cycle n - 1),
+    # not one later
     stop_events = [e for e in out.result.events if e[2].startswith("stop:")]
-    assert stop_events
-    k_stop = out.result.log.count - 1
+    assert len(stop_events) == 1
+    assert stop_cycle(out) == INJECT_SYNC - 1
     assert_safe(out, cfg)
 
 
@@ -114,22 +124,23 @@ def test_fault_decided_in_the_cycle_it_arrives(cfg):
             return r
         gw.supervisor.check_faults = spy
     run(cfg, inject=lambda emu: emu.faults.fault(1, 0x3210, emcy=True, at_sync=INJECT_SYNC), configure=configure)
-    # the fault is raised just before SYNC #INJECT_SYNC, i.e. gateway cycle INJECT_SYNC - 1
-    assert seen["k"] - (INJECT_SYNC - 1) in (0, 1)
+    # the fault is raised just before SYNC #INJECT_SYNC, i.e. gateway cycle INJECT_SYNC - 1: the
+    # supervisor sees it in that very cycle
+    assert seen["k"] == INJECT_SYNC - 1
 
 
 def test_heartbeat_loss_stops(cfg):
     out = run(cfg, inject=lambda emu: emu.faults.stop_heartbeat(2, at_sync=INJECT_SYNC))
     r = out.result.metrics["stop_reason"]
     assert "node 2: no heartbeat" in r
-    assert_safe(out, cfg) if out.emulator_final["brakes"].all() else None
+    assert_safe(out, cfg)                      # whatever the brakes were: they must be engaged now
 
 
 def test_drive_leaving_operation_enabled_stops(cfg):
     out = run(cfg, inject=lambda emu: emu.faults.quick_stop(1, at_sync=INJECT_SYNC))
     r = out.result.metrics["stop_reason"]
     assert "node 1" in r and ("left" in r.lower() or "quick stop" in r.lower())
-    assert out.emulator_final["brakes"].all()
+    assert out.emulator_final["brakes"].all() and out.emulator_final["brake_commanded"].all()
 
 
 @pytest.mark.parametrize("code,text", [(0x8120, "error passive"), (0x8140, "bus off")])
@@ -165,10 +176,12 @@ class FailingBus(can.BusABC):
 def test_bus_send_failure_stops_without_escaping(cfg, exc):
     def wrap(bus):
         return FailingBus(bus, after=3000, exc=exc)
-    out = run(cfg, wrap_bus=wrap)
+    out = run(cfg, wrap_bus=wrap)                    # returns: the error did not escape the run
     r = out.result.metrics["stop_reason"]
-    assert "send" in r.lower() or "bus" in r.lower()
-    assert out.result.log.count > 100
+    # the reason is the send failure itself, in the interface's own words, counted
+    assert "sending 0x" in r and "failed" in r and str(exc) in r, r
+    assert out.result.metrics["drive_counters"]["send_errors"] >= 1
+    assert stop_cycle(out) > 100 and out.result.log.count > 100
     # the gateway could not command the stop; the drives' own watchdog takes over
     assert any("take over" in e[2] or "disabled" in e[2] for e in out.result.events)
 
@@ -183,7 +196,7 @@ def test_slack_cable_stops(cfg):
         emu.submit(INJECT_SYNC + 100, lambda e, t: e.plant.set_external_force([0.0, 0.0, 0.0]))
     out = run(cfg, inject=inject)
     assert "slack" in out.result.metrics["stop_reason"]
-    assert out.emulator_final["brakes"].all()
+    assert out.emulator_final["brakes"].all() and out.emulator_final["brake_commanded"].all()
     log = out.result.log
     assert np.linalg.norm(out.emulator_final["position_m"] - log.position_m[log.count - 1]) < 5e-3
     assert np.all(out.emulator_final["tension_N"] > 0)             # hanging on its cables again
@@ -217,7 +230,9 @@ def test_persistent_garbage_stops(cfg, what):
         inject = lambda emu: emu.faults.encoder_jump(2, 5_000_000, cycles=None, at_sync=INJECT_SYNC)  # noqa: E731
     out = run(cfg, inject=inject)
     m = out.result.metrics
-    assert "node 2" in m["stop_reason"]
+    # the reaction: the burst limit on lost feedback (3 cycles), not the slower garbage count
+    assert "node 2: no feedback" in m["stop_reason"] and "3 consecutive" in m["stop_reason"], m["stop_reason"]
+    assert stop_cycle(out) == INJECT_SYNC + 1                   # the third cycle without it
     assert m["drive_counters"]["bad_frames" if what == "wrong-dlc" else "bad_values"] >= 3
     assert_safe(out, cfg)
 
