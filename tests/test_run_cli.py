@@ -1,6 +1,5 @@
 """`cspr-hil run` end to end: recordings, signals, refusals before any bus is opened."""
 import json
-import re
 import signal
 import subprocess
 import sys
@@ -84,7 +83,7 @@ def test_signal_mid_run_safe_stop_and_complete_files(tmp_path, sig):
         time.sleep(0.05)
     p.send_signal(sig)
     stdout, stderr = p.communicate(timeout=60)
-    assert p.returncode == 3, stderr[-2000:]
+    assert p.returncode == {"SIGINT": 130, "SIGTERM": 143}[sig.name], stderr[-2000:]   # stopped on request
     out = json.loads(stdout.strip().splitlines()[-1])
     assert f"{sig.name} received" in out["stop_reason"]
     cycles = out["cycles"]
