@@ -377,7 +377,7 @@ CASES: list[Case] = [
          2, ("path.csv", "line 1")),
 
     # ---- replay: the CAN log and its sidecar -------------------------------------------------
-    Case("replay-missing", "no such log", command("replay", "/nonexistent/run.log"), 1, ("run.log",)),
+    Case("replay-missing", "no such log", command("replay", "/nonexistent/run.log"), 2, ("run.log", "no such file")),
     Case("replay-asc-garbage", "an .asc log of garbage", replay_log(BINARY, name="run.asc", scenario=True), 1, ("run.asc",)),
     Case("replay-sidecar-not-json", "sidecar is not JSON", replay_log(GOOD_LOG, side="{not json"), 2, ("run.log.json", "line 1, column 2")),
     Case("replay-sidecar-list", "sidecar is a JSON list", replay_log(GOOD_LOG, side="[1, 2]"), 2, ("run.log.json",)),
@@ -509,6 +509,21 @@ def markdown(results: list[Result]) -> str:
     return "\n".join(rows)
 
 
+def option_cases() -> list[Case]:
+    """The bad command-line options of ``tests/test_cli.py`` (tested there in-process) as cases of
+    this table, each in a process of its own: for the report (``--options``), not the suite."""
+    from test_cli import BAD, LEM_3S  # noqa: PLC0415
+
+    def make_for(argv):
+        def make(cfg: Path, tmp: Path) -> list:
+            (tmp / "lem3.toml").write_text(LEM_3S)
+            (tmp / "file").write_text("")
+            return [a.replace("{tmp}", str(tmp)) for a in argv]
+        return make
+    return [Case("option: " + " ".join(a if a else "''" for a in argv), "a bad option", make_for(argv), 2, (option,))
+            for argv, option in BAD]
+
+
 def main(argv=None) -> int:
     import tempfile  # noqa: PLC0415
 
@@ -517,8 +532,9 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=3)
     ap.add_argument("--times", action="store_true", help="the slowest cases' durations (stderr)")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the case directories here")
+    ap.add_argument("--options", action="store_true", help="also the bad options of tests/test_cli.py, each in its own process")
     args = ap.parse_args(argv)
-    cases = [c for c in CASES if args.only is None or c.id in args.only.split(",")]
+    cases = [c for c in CASES + (option_cases() if args.options else []) if args.only is None or c.id in args.only.split(",")]
     with tempfile.TemporaryDirectory() as d:
         work = Path(args.keep) if args.keep else Path(d)
         work.mkdir(parents=True, exist_ok=True)
@@ -536,4 +552,5 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.path.insert(0, str(ROOT))
+    sys.path.insert(0, str(ROOT / "tests"))
     raise SystemExit(main())
