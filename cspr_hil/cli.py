@@ -670,7 +670,7 @@ def cmd_run(args) -> int:
     cc = _selected_controller(cfg, args)
     name = sc.name or args.scenario
     bus_cfg, emulate = selected_bus(cfg, args)
-    timing = args.timing or "realtime"
+    timing = args.timing or ("paced" if emulate else "realtime")     # the rig: strict real time
     _check_duration(args.duration, cc.period_s)
     zero = saved_zero(cfg, args.zero_file)
     status = args.status = LiveStatus(name, 0) if (_on_tty(args) and not args.no_status) else None
@@ -962,26 +962,14 @@ def _timing_args(p, default_text: str, paced: bool = False) -> None:
     if paced:
         g.add_argument("--paced", dest="timing", action="store_const", const="paced",
                        help="the gateway's deadlines at real time, the built-in emulator answering each SYNC at once "
-                            "(one thread: for a machine where real-time priority is not permitted)")
+                            "in the gateway's thread (the default with the built-in emulator: a late cycle is counted "
+                            "as a missed deadline, it cannot lose the drives' feedback)")
     g.add_argument("--realtime", dest="timing", action="store_const", const="realtime",
                    help="strict real time: the wall clock on both sides" + default_text)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from cspr_hil import __version__  # noqa: PLC0415
-
-    ap = _Parser(prog="cspr-hil", formatter_class=_Formatter,
-                 description="HIL drive gateway over CAN for a 3-cable suspended robot (MPC-EI on PIQP): offline "
-                             "simulation, the gateway on a CAN bus (the built-in emulator, or CiA 402 drives), "
-                             "commissioning, recordings and reports.",
-                 epilog="`%(prog)s COMMAND --help` describes each command, with examples.\n\n"
-                        "examples:\n  # the paper's circle on the built-in emulator, in simulated time\n"
-                        "  %(prog)s run --scenario circle --lockstep\n"
-                        "  # the drives on can0: bring-up and checks first, nothing moves\n"
-                        "  %(prog)s check --no-emulate -i socketcan -c can0\n\n" + _exit_table())
-    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
-
+def _add_sim(sub) -> None:
+    """The ``sim`` command's options."""
     p = _sub(sub, "sim", "offline closed loop (no CAN): controller + Eq. 22 + plant",
              "The controller and the plant model in one process, no CAN and no drives: the closed loop of the\n"
              "paper, as fast as the machine goes. Writes the time series (NPZ, CSV), summary.json and the\n"
@@ -1003,6 +991,9 @@ def build_parser() -> argparse.ArgumentParser:
     _telemetry_args(p)
     p.set_defaults(fn=cmd_sim, check=_check_telemetry)
 
+
+def _add_bench(sub) -> None:
+    """The ``bench`` command's options."""
     p = _sub(sub, "bench", "benchmarks: MPC step, the gateway's cycle, real-time runs",
              "Figures from one run on this machine (medians and p99; never pass/fail thresholds).\n"
              "Default: one MPC step (fast vs naive vs Hildreth), the driver's cycle, the telemetry hand-off,\n"
@@ -1031,7 +1022,10 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(fn=cmd_bench)
 
-    p = _sub(sub, "run", "the gateway over CAN (default: the built-in emulator on a virtual bus, real time)",
+
+def _add_run(sub) -> None:
+    """The ``run`` command's options."""
+    p = _sub(sub, "run", "the gateway over CAN (default: the built-in emulator on a virtual bus, paced real time)",
              "The gateway on the bus of bus.toml (or -i/-c/-b): bring-up of the three CiA 402 drives, the checks\n"
              "before motion, enable, the approach, the scenario, the stop (hold, brakes, disable). Everything\n"
              "that can be refused (options, configuration, reference) is refused before a bus is opened.\n"
@@ -1049,8 +1043,9 @@ def build_parser() -> argparse.ArgumentParser:
     _controller_args(p)
     _bus_args(p)
     _emulate_args(p, "the drives on this bus")
-    _timing_args(p, " (the default); the built-in emulator on its own thread integrates its plant in real time",
-                 paced=True)
+    _timing_args(p, " (the default on a real bus); the built-in emulator on its own thread integrates its plant in "
+                    "real time (on a VM whose host steals the CPU for milliseconds, 3 cycles without feedback stop "
+                    "the run, as they would on the rig)", paced=True)
     _rate_arg(p, "control rate in Hz, 10 .. 5000 and within the bus's budget (500 the reference; 1000 needs "
                  "velocity_source = \"position-difference\")")
     p.add_argument("--duration", type=DURATION, default=None, metavar="S",
@@ -1070,6 +1065,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_run, check=_check_telemetry)
 
     # commissioning: bodies in cspr_hil/tools/commission.py (docs/commissioning.md)
+
+
+def _add_scan(sub) -> None:
+    """The ``scan`` command's options."""
     p = _sub(sub, "scan", "which CANopen node ids answer on the bus: identity and NMT state, as a table",
              "Listen for heartbeats, then ask each node id 1..127 for its identity (1018h) by SDO: which\n"
              "drives answer, their vendor, product, revision, serial and NMT state. Sends nothing else.",
@@ -1083,6 +1082,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(fn=cmd_scan)
 
+
+def _add_check(sub) -> None:
+    """The ``check`` command's options."""
     p = _sub(sub, "check", "bring-up and read-back, no enable, and the checks before motion",
              "The full bring-up of every drive (identity, EDS/DCF, units, limits, PDO mapping) and its\n"
              "read-back, with nothing enabled; then the checks before motion: the saved zero's pose, the bus\n"
@@ -1101,6 +1103,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(fn=cmd_check)
 
+
+def _add_zero(sub) -> None:
+    """The ``zero`` command's options."""
     p = _sub(sub, "zero", "with the load at home: save each encoder's reading as the home pose's",
              "Bring the drives up (no enable) and save each encoder's reading (6064h) as that of the home pose\n"
              "of rig.toml, in encoder-zero.json of the configuration directory (or --zero-file). Every later\n"
@@ -1117,6 +1122,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(fn=cmd_zero)
 
+
+def _add_home(sub) -> None:
+    """The ``home`` command's options."""
     p = _sub(sub, "home", "with a saved zero: move the load from where it is (measured) back to home",
              "With a saved encoder zero (`cspr-hil zero`), the load's pose is measured at bring-up; a gateway\n"
              "run then moves it from there to home along a tension-feasible approach and holds it there.",
@@ -1132,6 +1140,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(fn=cmd_home)
 
+
+def _add_commission(sub) -> None:
+    """The ``commission`` command's options."""
     p = _sub(sub, "commission", "with low limits: do encoders, torque signs and directions agree with the geometry?",
              "One drive at a time with low torque limits, then 3 mm along each axis: do the encoders, the\n"
              "torque signs and the directions of motion agree with rig.toml's geometry? Each disagreement\n"
@@ -1146,6 +1157,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(fn=cmd_commission)
 
+
+def _add_emulate(sub) -> None:
+    """The ``emulate`` command's options."""
     p = _sub(sub, "emulate", "the three emulated CiA 402 drives as their own process, until Ctrl-C",
              "The built-in emulator's three CiA 402 drives and plant as a process of their own on a bus\n"
              "(a virtual CAN device, udp_multicast, python-can-remote), for `cspr-hil run --no-emulate` in\n"
@@ -1163,6 +1177,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="configuration directory (default: the shipped configs/)")
     p.set_defaults(fn=cmd_emulate, json=False)
 
+
+def _add_replay(sub) -> None:
+    """The ``replay`` command's options."""
     p = _sub(sub, "replay", "play a recorded CAN log back into the gateway's decoders (offline)",
              "The gateway, offline, fed with the feedback frames of a recorded run: it decodes them as the\n"
              "run did and computes the torques it would send, compared frame by frame with the recorded ones.\n"
@@ -1183,6 +1200,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(fn=cmd_replay)
 
+
+def _add_view(sub) -> None:
+    """The ``view`` command's options."""
     p = _sub(sub, "view", "open a .rrd recording in the rerun viewer",
              "Open a recording of run/sim --save FILE.rrd in the native rerun viewer (its server bound to\n"
              "127.0.0.1). Needs a display.",
@@ -1193,6 +1213,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", type=_recording, metavar="FILE.rrd", help="a rerun recording written by --save")
     p.set_defaults(fn=cmd_view, json=False)
 
+
+def _add_report(sub) -> None:
+    """The ``report`` command's options."""
     p = _sub(sub, "report", "compare controller profiles on scenarios: one markdown table, one PNG",
              "Every profile on every scenario (offline with the one-cycle RPDO delay, and/or through the CAN\n"
              "loop in lockstep): OUT/report.md and OUT/report.png. With --mismatch the emulated plant differs\n"
@@ -1221,6 +1244,9 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.set_defaults(fn=cmd_report)
 
+
+def _add_identify(sub) -> None:
+    """The ``identify`` command's options."""
     p = _sub(sub, "identify", "mass, inertia, viscous and Coulomb friction from a recording (least squares on Eq. 1-2)",
              "Least squares on the motor and load equations (Eq. 1-2) over a run --can-log recording or a\n"
              "sim --out time series: the load's mass, each motor's inertia, viscous and Coulomb friction, with\n"
@@ -1234,6 +1260,24 @@ def build_parser() -> argparse.ArgumentParser:
     _rate_arg(p, "control rate of the recorded run in Hz (default: the time series' own; 500 for a CAN log)")
     _common(p)
     p.set_defaults(fn=cmd_identify)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from cspr_hil import __version__  # noqa: PLC0415
+
+    ap = _Parser(prog="cspr-hil", formatter_class=_Formatter,
+                 description="HIL drive gateway over CAN for a 3-cable suspended robot (MPC-EI on PIQP): offline "
+                             "simulation, the gateway on a CAN bus (the built-in emulator, or CiA 402 drives), "
+                             "commissioning, recordings and reports.",
+                 epilog="`%(prog)s COMMAND --help` describes each command, with examples.\n\n"
+                        "examples:\n  # the paper's circle on the built-in emulator, in simulated time\n"
+                        "  %(prog)s run --scenario circle --lockstep\n"
+                        "  # the drives on can0: bring-up and checks first, nothing moves\n"
+                        "  %(prog)s check --no-emulate -i socketcan -c can0\n\n" + _exit_table())
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
+    for add in (_add_sim, _add_bench, _add_run, _add_scan, _add_check, _add_zero, _add_home, _add_commission, _add_emulate, _add_replay, _add_view, _add_report, _add_identify):
+        add(sub)
     return ap
 
 
