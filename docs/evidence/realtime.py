@@ -30,8 +30,8 @@ def config_dir(exe: str, tmp: Path, rate: int) -> Path | None:
         return None
     py = Path(exe).with_name("python")
     src = subprocess.run([str(py), "-c", "from cspr_hil.config import DEFAULT_CONFIG_DIR as d; print(d)"],
-                         capture_output=True, text=True).stdout.strip() or \
-        subprocess.run([str(py), "-c", "from cspr_hil.config import CONFIG_DIR as d; print(d)"], capture_output=True, text=True).stdout.strip()
+                         capture_output=True, text=True, cwd="/").stdout.strip() or \
+        subprocess.run([str(py), "-c", "from cspr_hil.config import CONFIG_DIR as d; print(d)"], capture_output=True, text=True, cwd="/").stdout.strip()
     d = tmp / f"cfg-{abs(hash(exe))}"
     if not d.exists():
         shutil.copytree(src, d, ignore=shutil.ignore_patterns("examples"))
@@ -45,11 +45,11 @@ with tempfile.TemporaryDirectory() as tmp:
         for load in map(int, a.loads.split(",")):
             for exe in a.exes:
                 cfg = config_dir(exe, Path(tmp), rate)
-                cmd = [exe, "run", "--scenario", "circle", "--duration", str(a.duration), "--rate", str(rate), "--json"]
+                cmd = [exe, "run", "--scenario", "circle", "--realtime", "--duration", str(a.duration), "--rate", str(rate), "--json"]
                 cmd += ["--config", str(cfg)] if cfg else []
                 hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(load)]
                 try:
-                    r = subprocess.run(cmd, capture_output=True, text=True, timeout=a.duration * 4 + 120)
+                    r = subprocess.run(cmd, capture_output=True, text=True, timeout=a.duration * 4 + 120, cwd="/")
                 finally:
                     for h in hogs:
                         h.kill()
