@@ -10,6 +10,7 @@ import subprocess
 
 import pytest
 
+from processes import stop_child
 from bad_inputs import CASES, CLI, ROOT, listener, multicast_group, problems, run_cases, use_udp_bus
 from cspr_hil.config import DEFAULT_CONFIG_DIR, STATIC_TORQUE_MARGIN, load_config
 from cspr_hil.drivers.cia402 import sent_by_master
@@ -56,13 +57,7 @@ def test_the_counter_counts_a_good_run(tmp_path):
         assert gateway > 50               # NMT, every bring-up SDO request, heartbeats
     finally:
         bus.shutdown()
-        if emu.poll() is None:
-            emu.send_signal(signal.SIGINT)
-        try:
-            emu.wait(15)
-        except subprocess.TimeoutExpired:
-            emu.kill()
-            emu.wait(5)
+        stop_child(emu)
         emu.stderr.close()
 
 

@@ -15,6 +15,7 @@ import can
 import pytest
 
 from cspr_hil.errors import ConfigError
+from processes import stop_child
 from cspr_hil.tools.bridge import DEFAULT_HOST, check_host, is_loopback
 
 pytest.importorskip("can_remote")
@@ -49,13 +50,7 @@ def free_port() -> int:
 
 
 def stop(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
+    stop_child(p, signal.SIGTERM, 10.0)
 
 
 def test_the_bridge_listens_on_loopback_only_and_carries_frames():

@@ -16,7 +16,6 @@ import json
 import random
 import re
 import shutil
-import signal
 import struct
 import subprocess
 import sys
@@ -36,6 +35,7 @@ from cspr_hil.executive.session import run_session
 from cspr_hil.sim.dictionary import ABORT_TOGGLE, DriveDictionary, ObjectDef, codec_of, load_definitions
 from cspr_hil.sim.emulator import DriveEmulator
 from drivers_fixtures import rig
+from processes import stop_child
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "configs" / "examples" / "epos4"
@@ -384,12 +384,7 @@ def test_run_over_the_bus_chosen_in_bus_toml_with_the_emulator_as_its_own_proces
         # lockstep over the wire between processes: the same result as the in-process emulator
         assert out["rms_contour_error_m"] == default_rms["line"]
     finally:
-        emu.send_signal(signal.SIGINT)
-        try:
-            emu.wait(15)
-        except subprocess.TimeoutExpired:
-            emu.kill()
-            emu.wait(5)
+        stop_child(emu)
         emu.stderr.close()
 
 
